@@ -30,23 +30,21 @@ import torch
 from tqdm import tqdm
 
 from envs import game_spec
-from worldmodels import seeding
+from worldmodels import dream_check, seeding
 from worldmodels.agent import EpisodeJob, play_episode, run_episode
 from worldmodels.artefacts import load_npz, read_json, save_npz
 from worldmodels.cmaes import CMAES
 from worldmodels.curriculum import Curriculum
-from worldmodels.data import load_episode
 from worldmodels.devices import set_threads
-from worldmodels.dream import dream_returns
+from worldmodels.dream import dream_returns, first_latents
 from worldmodels.errors import UserError, report_errors
-from worldmodels.executors import make_executor
+from worldmodels.executors import Stragglers, make_executor
 from worldmodels.layout import prepare_stage, stage_dir
 from worldmodels.logs import CSVLog
 from worldmodels.mdnrnn import MODEL_FILE, load_model
 from worldmodels.media import write_gif
 from worldmodels.plots import plot_log
 from worldmodels.policy import ControllerShape, controller_shape
-from worldmodels.rollouts import rollout_ids, rollout_path
 from worldmodels.settings import ControllerSettings, resolve
 from worldmodels.vae import VISION_FILE, load_vision, tensor_to_frames
 
@@ -56,17 +54,6 @@ SNAPSHOT = re.compile(r"snapshot_(\d{5})\.npz$")
 KEEP_SNAPSHOTS = 2
 COLUMNS = ["generation", "mean", "best", "worst", "std", "sigma", "max_timesteps", "eval_mean", "eval_std",
            "seconds"]
-
-
-def first_latents(settings: ControllerSettings, z_dim: int) -> np.ndarray:
-    """mu of the first frame of every real rollout: where the dreams start (thesis 3.1.4)."""
-    rollouts, latents = stage_dir(settings, "random_rollouts"), stage_dir(settings, "vision") / "latents"
-    action_dim = game_spec(settings.game).action_dim
-    firsts = [load_episode((i, str(rollout_path(rollouts, i)), str(rollout_path(latents, i)), z_dim,
-                            action_dim)).mu[0] for i in rollout_ids(rollouts)]
-    if not firsts:
-        raise UserError(f"{rollouts}: no rollouts to start the dreams from")
-    return np.stack(firsts)
 
 
 def dream_starts(settings, starts: np.ndarray, generation: int, count: int):
@@ -109,6 +96,21 @@ def evaluate_mean(settings, executor, shape, paths, mean, generation) -> tuple[f
     jobs = real_jobs(settings, shape, paths, mean[None], seeds, settings.max_episode_steps)
     rewards = np.array([r.reward for _, r in executor.map_unordered(run_episode, jobs)])
     return float(rewards.mean()), float(rewards.std())
+
+
+def run_dream_check(settings, model, starts, folder) -> None:
+    """Fixed policies in the dream and the real game, before any generation (worldmodels/dream_check.py)."""
+    episodes = settings.dream_check
+    with make_executor(settings.cores, len(dream_check.policy_names(settings.game)) * episodes) as executor:
+        rows = dream_check.check(model, settings.game, starts, executor, episodes, settings.dream_max_len,
+                                 settings.temperature, settings.done_threshold, settings.initial_z_noise,
+                                 settings.seed, settings.max_episode_steps)
+    dream_check.write_csv(folder / dream_check.CSV, rows)
+    print(f"dream check ({episodes} episodes per policy, {folder / dream_check.CSV}):")
+    print(dream_check.format_rows(rows))
+    warning = dream_check.verdict(rows)
+    if warning:
+        print(f"warning: {warning}")
 
 
 def latest_snapshot(folder: Path) -> Path | None:
@@ -189,6 +191,9 @@ def main(argv: list[str] | None = None) -> Path:
     folder = prepare_stage(settings, STAGE)
     starts = first_latents(settings, model_settings["z_dim"]) if settings.in_dream else None
 
+    if settings.in_dream and settings.dream_check and not (folder / dream_check.CSV).exists():
+        run_dream_check(settings, model, starts, folder)
+
     # 2. CMA-ES from x0 ~ N(0, I) (thesis 3.1.4), or the latest snapshot.
     snapshot = Path(settings.resume_from) if settings.resume_from else latest_snapshot(folder)
     if snapshot is not None:
@@ -203,7 +208,8 @@ def main(argv: list[str] | None = None) -> Path:
     # 3. Generations: ask, score every candidate over --trials episodes, tell.
     limit = settings.dream_max_len if settings.in_dream else settings.max_episode_steps
     target = settings.target_cumulative_reward
-    with make_executor(settings.cores, cluster=settings.cluster) as executor, \
+    stragglers = None if settings.straggler_timeout == 0 else Stragglers(settings.straggler_timeout or None)
+    with make_executor(settings.cores, cluster=settings.cluster, stragglers=stragglers) as executor, \
             CSVLog(folder / "log.csv", COLUMNS) as log, \
             tqdm(total=settings.generations, initial=es.generation, unit="generation", desc=STAGE,
                  dynamic_ncols=True) as bar:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 
 import numpy as np
@@ -118,6 +119,11 @@ def test_controller_in_the_dream_then_test_against_the_random_agent(trained, tmp
     assert (folder / "rewards.png").exists() and list((folder / "samples").glob("dream_*.gif"))
     rows = (folder / "log.csv").read_text().splitlines()
     assert len(rows) == 3  # two generations
+    check = (folder / "dream_check.csv").read_text().splitlines()
+    assert check[0].startswith("policy,dream_mean") and [r.split(",")[0] for r in check[1:]] == [
+        "still", "left", "right", "random"]
+    for row in check[1:]:  # capped at the smoke's 20 steps, dreamed and real
+        assert all(0 < float(v) <= 20 for v in (row.split(",")[1], row.split(",")[3]))
     trained_stats = test_stage.main([*SMOKE, "--data_dir", str(data_dir)])
     random_stats = test_stage.main([*SMOKE, "--data_dir", str(data_dir), "--random_agent"])
     results = load_npz(data_dir / "DoomTakeCover" / "smoke-DoomTakeCover" / "test" / "results.npz")
@@ -157,3 +163,42 @@ def test_car_racing_controller_in_the_real_environment(tmp_path):
     assert load_npz(folder / "controller.npz")["mean"].shape == (3 * (8 + 16) + 3,)
     row = dict(zip(*(line.split(",") for line in (folder / "log.csv").read_text().splitlines()), strict=True))
     assert row["max_timesteps"] == "10" and np.isfinite(float(row["best"]))
+
+
+def test_killing_a_dask_worker_mid_generation_gives_the_same_controller(trained, tmp_path):
+    """Real-environment fitness on `--cluster local:2`; one worker is killed while it plays an episode."""
+    import threading
+    import time
+
+    psutil = pytest.importorskip("psutil")
+    pytest.importorskip("dask.distributed")
+    argv = [*SMOKE, "--no-in_dream", "--generations", "2", "--max_episode_steps", "150", "--trials", "2",
+            "--eval_interval", "0"]
+    unbroken = controller_stage.main([*argv, "--data_dir", str(fresh(trained, tmp_path, "unbroken"))])
+    broken_dir = fresh(trained, tmp_path, "broken")
+    outcome = {}
+
+    def run():
+        try:
+            outcome["folder"] = controller_stage.main([*argv, "--data_dir", str(broken_dir), "--cluster", "local:2"])
+        except BaseException as error:  # noqa: BLE001 - reported by the assertion below
+            outcome["error"] = error
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    killed, deadline = None, time.monotonic() + 120
+    while killed is None and thread.is_alive() and time.monotonic() < deadline:
+        # A Dask worker process with a ViZDoom engine below it is playing an episode.
+        for process in psutil.Process().children(recursive=True):
+            with contextlib.suppress(psutil.Error):
+                engines = process.children()
+                if any(engine.name() == "vizdoom" for engine in engines):
+                    for child in [process, *engines]:
+                        child.kill()
+                    killed = process.pid
+                    break
+        time.sleep(0.05)
+    thread.join(timeout=300)
+    assert killed is not None, "no Dask worker was seen playing an episode"
+    assert "error" not in outcome, outcome.get("error")
+    assert_same_arrays(load_npz(unbroken / "controller.npz"), load_npz(outcome["folder"] / "controller.npz"))

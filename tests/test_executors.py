@@ -71,3 +71,54 @@ def test_a_local_dask_cluster_gives_the_same_results(tmp_path):
         marker = str(tmp_path / "marker")
         recovered = dict(cluster.map_unordered(die_once, [(i, marker) for i in range(8)]))
     assert Path(marker).exists() and recovered == {i: i * i for i in range(8)}
+
+
+def hang_once(args: tuple[int, str]) -> int:
+    """Task 0 hangs (for a minute) the first time it runs (a marker file remembers)."""
+    import time
+
+    x, marker = args
+    if x == 0 and not Path(marker).exists():
+        Path(marker).write_text("hung")
+        time.sleep(60)
+    return x * x
+
+
+def test_stragglers_limit_is_a_timeout_or_a_multiple_of_the_median():
+    from worldmodels.executors import Stragglers
+
+    assert Stragglers(timeout=2.5).limit([]) == 2.5
+    assert Stragglers().limit([]) is None  # nothing measured yet: wait
+    assert Stragglers(factor=3, minimum=1).limit([1.0, 2.0, 9.0]) == 6.0
+    assert Stragglers(factor=3, minimum=10).limit([1.0]) == 10.0
+
+
+def test_a_straggler_is_resubmitted_and_the_first_copy_wins(tmp_path):
+    import time
+
+    from worldmodels.executors import Stragglers
+
+    marker = str(tmp_path / "marker")
+    start = time.monotonic()
+    with ProcessExecutor(2, stragglers=Stragglers(timeout=1.0)) as pool:
+        results = dict(pool.map_unordered(hang_once, [(i, marker) for i in range(4)]))
+        again = dict(pool.map_unordered(square, range(3)))  # the hung worker was replaced
+    assert Path(marker).exists()  # the first copy really hung
+    assert results == {i: i * i for i in range(4)} and again == {0: 0, 1: 1, 2: 4}
+    assert time.monotonic() - start < 45  # not the 60 s of the hung copy
+
+
+def test_a_dask_straggler_is_resubmitted(tmp_path):
+    import time
+
+    import pytest
+
+    pytest.importorskip("dask.distributed")
+    from worldmodels.executors import DaskExecutor, Stragglers
+
+    marker = str(tmp_path / "marker")
+    with DaskExecutor("local:2", stragglers=Stragglers(timeout=1.0)) as cluster:
+        start = time.monotonic()
+        results = dict(cluster.map_unordered(hang_once, [(i, marker) for i in range(4)]))
+        assert time.monotonic() - start < 45
+    assert Path(marker).exists() and results == {i: i * i for i in range(4)}

@@ -10,7 +10,23 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from envs import game_spec
+from worldmodels.data import load_episode
+from worldmodels.errors import UserError
+from worldmodels.layout import stage_dir
+from worldmodels.rollouts import rollout_ids, rollout_path
 from worldmodels.sampler import draw, sample_mixture
+
+
+def first_latents(settings, z_dim: int) -> np.ndarray:
+    """mu of the first frame of every real rollout: where the dreams start (thesis 3.1.4)."""
+    rollouts, latents = stage_dir(settings, "random_rollouts"), stage_dir(settings, "vision") / "latents"
+    action_dim = game_spec(settings.game).action_dim
+    firsts = [load_episode((i, str(rollout_path(rollouts, i)), str(rollout_path(latents, i)), z_dim,
+                            action_dim)).mu[0] for i in rollout_ids(rollouts)]
+    if not firsts:
+        raise UserError(f"{rollouts}: no rollouts to start the dreams from")
+    return np.stack(firsts)
 
 
 def scripted_actions(game: str, steps: int) -> np.ndarray:

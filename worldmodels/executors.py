@@ -5,6 +5,11 @@ A task is a picklable function and argument that carries its own seeds, so a res
 on which worker ran it. `map_unordered` yields `(index, result)` as tasks complete. A worker process
 that dies (killed, out of memory) takes only its current task with it: the pool is rebuilt and the
 unfinished tasks are resubmitted.
+
+With a `Stragglers` policy (stage 4's `--straggler_timeout`), a task that is still running at the
+tail of a batch, when workers are idle, for longer than the policy allows gets a second copy on an
+idle worker, and whichever copy finishes first is used: the copies compute the same result, since a
+task carries its own seeds. One slow or hung machine then no longer holds up a generation.
 """
 
 from __future__ import annotations
@@ -15,8 +20,11 @@ import contextlib
 import multiprocessing
 import os
 import signal
+import statistics
+import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from typing import Any
 
 from worldmodels.errors import UserError
@@ -74,6 +82,68 @@ def _init_worker() -> None:
         pass
 
 
+@dataclass(frozen=True)
+class Stragglers:
+    """When a running task counts as a straggler: `timeout` seconds in the tail of a batch, or, when
+    `timeout` is None, `factor` times the median task so far but at least `minimum` seconds."""
+
+    timeout: float | None = None
+    factor: float = 3.0
+    minimum: float = 10.0
+
+    def limit(self, durations: list[float]) -> float | None:
+        if self.timeout is not None:
+            return self.timeout
+        return max(self.minimum, self.factor * statistics.median(durations)) if durations else None
+
+
+class _Timed:
+    """`fn` that also returns how long it ran (picklable, for the worker processes)."""
+
+    def __init__(self, fn: Callable):
+        self.fn = fn
+
+    def __call__(self, task):
+        start = time.perf_counter()
+        result = self.fn(task)
+        return time.perf_counter() - start, result
+
+
+POLL_SECONDS = 0.5
+
+
+def _speculative(pending: dict[int, Any], fn: Callable, submit: Callable, wait_first: Callable,
+                 workers: int, stragglers: Stragglers, copies: dict) -> Iterator[tuple[int, Any]]:
+    """Run `pending` (index -> task, emptied as results come) through `submit(fn, task) -> future`,
+    yielding `(index, result)` once per index; a task in the tail (no more pending tasks than
+    workers) for longer than `stragglers` allows gets one more copy. `copies` (future -> index)
+    is left holding every submitted future, so the caller can cancel the losers."""
+    timed = _Timed(fn)
+    copies.update({submit(timed, task): index for index, task in pending.items()})
+    count = dict.fromkeys(pending, 1)
+    durations: list[float] = []
+    tail_since: dict[int, float] = {}
+    waiting = set(copies)
+    while pending:
+        done, waiting = wait_first(waiting, POLL_SECONDS)
+        for future in done:
+            index = copies[future]
+            if index in pending:  # the first copy to finish; a later one is ignored
+                seconds, result = future.result()
+                durations.append(seconds)
+                del pending[index]
+                yield index, result
+        if len(pending) > workers:
+            continue
+        now, limit = time.monotonic(), stragglers.limit(durations)
+        for index in pending:
+            since = tail_since.setdefault(index, now)
+            if limit is not None and count[index] < 2 and now - since > limit:
+                future = submit(timed, pending[index])
+                copies[future], count[index] = index, 2
+                waiting.add(future)
+
+
 class InlineExecutor:
     """Runs tasks one after another in this process (`--cores 1`)."""
 
@@ -96,9 +166,10 @@ class InlineExecutor:
 class ProcessExecutor:
     """A pool of `workers` spawned processes with one BLAS thread each."""
 
-    def __init__(self, workers: int, max_restarts: int = 3):
+    def __init__(self, workers: int, max_restarts: int = 3, stragglers: Stragglers | None = None):
         self.workers = workers
         self.max_restarts = max_restarts
+        self.stragglers = stragglers
         self._pool: cf.ProcessPoolExecutor | None = None
 
     def _start(self) -> cf.ProcessPoolExecutor:
@@ -124,13 +195,20 @@ class ProcessExecutor:
         while pending:
             if self._pool is None:
                 self._pool = self._start()
-            futures = {self._pool.submit(fn, task): index for index, task in pending.items()}
             try:
-                for future in cf.as_completed(futures):
-                    index = futures[future]
-                    result = future.result()
-                    del pending[index]
-                    yield index, result
+                if self.stragglers is None:
+                    futures = {self._pool.submit(fn, task): index for index, task in pending.items()}
+                    for future in cf.as_completed(futures):
+                        index = futures[future]
+                        result = future.result()
+                        del pending[index]
+                        yield index, result
+                else:
+                    copies: dict = {}
+                    yield from _speculative(pending, fn, self._pool.submit, _wait_first, self.workers,
+                                            self.stragglers, copies)
+                    if not all(future.done() for future in copies):
+                        self._terminate()  # a losing copy still runs (perhaps hung): free its worker
             except BrokenProcessPool:
                 # A worker died; results already yielded stand, the rest are recomputed.
                 self._pool.shutdown(wait=False, cancel_futures=True)
@@ -168,6 +246,10 @@ class ProcessExecutor:
         self.close()
 
 
+def _wait_first(futures, timeout: float):
+    return cf.wait(futures, timeout=timeout, return_when=cf.FIRST_COMPLETED)
+
+
 class DaskExecutor:
     """Tasks on a Dask cluster (`--cluster tcp://HOST:PORT`), or on one it starts (`--cluster local:N`).
 
@@ -177,7 +259,8 @@ class DaskExecutor:
     a partial set of episodes.
     """
 
-    def __init__(self, address: str, connect_timeout: float = 10.0):
+    def __init__(self, address: str, connect_timeout: float = 10.0, stragglers: Stragglers | None = None):
+        self.stragglers = stragglers
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError as error:
@@ -199,14 +282,33 @@ class DaskExecutor:
         self.workers = max(1, len(self.client.scheduler_info()["workers"]))
 
     def map_unordered(self, fn: Callable, tasks: Iterable) -> Iterator[tuple[int, Any]]:
-        from dask.distributed import as_completed
+        from dask.distributed import as_completed, wait
 
-        futures = {self.client.submit(fn, task, pure=False): index for index, task in enumerate(tasks)}
+        if self.stragglers is None:
+            futures = {self.client.submit(fn, task, pure=False): index for index, task in enumerate(tasks)}
+            try:
+                for future in as_completed(futures):
+                    yield futures[future], future.result()
+            finally:
+                self.client.cancel(list(futures))
+            return
+
+        def submit(timed, task):
+            return self.client.submit(timed, task, pure=False)
+
+        def wait_first(futures, timeout):
+            try:
+                done = wait(list(futures), timeout=timeout, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                return set(), futures
+            return set(done.done), set(done.not_done)
+
+        copies: dict = {}
+        workers = max(1, len(self.client.scheduler_info()["workers"]))
         try:
-            for future in as_completed(futures):
-                yield futures[future], future.result()
+            yield from _speculative(dict(enumerate(tasks)), fn, submit, wait_first, workers, self.stragglers, copies)
         finally:
-            self.client.cancel(list(futures))
+            self.client.cancel(list(copies))
 
     def close(self) -> None:
         self.client.close()
@@ -220,11 +322,13 @@ class DaskExecutor:
         self.close()
 
 
-def make_executor(cores: int, tasks: int | None = None, cluster: str | None = None):
-    """The executor for `--cores` (never more workers than tasks), or for `--cluster`."""
+def make_executor(cores: int, tasks: int | None = None, cluster: str | None = None,
+                  stragglers: Stragglers | None = None):
+    """The executor for `--cores` (never more workers than tasks), or for `--cluster`; `stragglers`
+    resubmits slow tasks (only for tasks that may safely run twice: they write no files)."""
     if cluster:
-        return DaskExecutor(cluster)
+        return DaskExecutor(cluster, stragglers=stragglers)
     workers = resolve_cores(cores)
     if tasks is not None:
         workers = max(1, min(workers, tasks))
-    return InlineExecutor() if workers == 1 else ProcessExecutor(workers)
+    return InlineExecutor() if workers == 1 else ProcessExecutor(workers, stragglers=stragglers)

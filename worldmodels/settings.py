@@ -172,6 +172,9 @@ class ControllerSettings(CommonSettings):
                                      "Table 4.6", minimum=0.0)
     done_threshold: float = setting(0.5, "a dream episode ends when the done head exceeds this",
                                     "Table 4.6", minimum=0.0)
+    dream_check: int = setting(16, "before training in the dream, play fixed policies for N episodes each in "
+                               "the dream and the real game and compare (0 = skip; worldmodels/dream_check.py)",
+                               "ours (MEASURED.md's sanity check)", identity=False, minimum=0)
     curriculum: tuple[int, int] | None = setting(None, "START,STEP: cap episodes at START steps and add "
                                                  "STEP whenever the best mean fitness improves",
                                                  "thesis 3.1.4.2")
@@ -185,6 +188,10 @@ class ControllerSettings(CommonSettings):
                             "(SimpleAgents)", "thesis 3.1.4.3", choices=("self-play", "simple"))
     self_play_interval: int = setting(10, "refresh the frozen self-play copy every N generations",
                                       "Table 4.12", minimum=1)
+    straggler_timeout: float | None = setting(None, "give an evaluation still running at the tail of a "
+                                              "generation after this many seconds a second copy (default: "
+                                              "3x the median evaluation, at least 10 s; 0 = never)",
+                                              "ours (thesis 3.1.4.1's cluster)", identity=False, minimum=0.0)
     cluster: str | None = setting(None, "evaluate on a Dask cluster: tcp://HOST:PORT, or local:N to "
                                   "start one", "thesis 3.1.4.1 (replaces --cluster_mode)", identity=False)
 
