@@ -10,7 +10,8 @@ Writes  DATA_DIR/GAME/EXPERIMENT/controller/
 
 Each generation, CMA-ES proposes --lambda_ candidates; each is scored by its mean cumulative reward
 over --trials episodes with their own seeds. In the dream (--in_dream) all lambda x trials episodes
-step the MDN-RNN together as one batch.
+step the MDN-RNN together as one batch. Pommerman evolves a pair of controllers with two CMA-ES
+(thesis 3.1.4.3, Table 4.12; worldmodels/team_stages.py).
 
     python controller.py --tag dtc/mdn-lstm
     python controller.py --tag cr0/mdn-lstm --cores 48
@@ -46,6 +47,7 @@ from worldmodels.media import write_gif
 from worldmodels.plots import plot_log
 from worldmodels.policy import ControllerShape, controller_shape
 from worldmodels.settings import ControllerSettings, resolve
+from worldmodels.team_stages import train_pair
 from worldmodels.vae import VISION_FILE, load_vision, tensor_to_frames
 
 STAGE = "controller"
@@ -171,6 +173,8 @@ def is_complete(settings: ControllerSettings) -> bool:
 def main(argv: list[str] | None = None) -> Path:
     # 1. Settings; the Vision and Model it reads (thesis 3.1.4).
     settings = resolve(STAGE, argv, __doc__)
+    if settings.game == "PommeTeamCompetition":  # the controller pair (thesis 3.1.4.3)
+        return train_pair(settings)
     paths = (str(stage_dir(settings, "vision") / VISION_FILE), str(stage_dir(settings, "model") / MODEL_FILE))
     for path, stage in zip(paths, ("vision", "model"), strict=True):
         if not Path(path).exists():

@@ -1,17 +1,22 @@
-"""Stage 3: train the Model, an MDN-RNN with an LSTM or a DNC (thesis 3.1.3, 3.2.3; Tables 4.2, 4.5, 4.7).
+"""Stage 3: train the Model, an MDN-RNN with an LSTM or a DNC (thesis 3.1.3, 3.2.3; Tables 4.2, 4.5, 4.7,
+4.11, 4.13).
 
-Reads   random_rollouts/rollout_NNNNNN.npz (actions, terminated) and vision/latents/ (mu, logvar)
+Reads   random_rollouts/rollout_NNNNNN.npz (actions, terminated) and vision/latents/ (mu, logvar);
+        with --model_input frames (Pommerman, no Vision) the rollouts' raw `states` instead
 Writes  DATA_DIR/GAME/EXPERIMENT/model/
           model.npz          the MDN-RNN's weights + settings (z_dim and action_dim included)
-          log.csv, loss.png  training and held-out NLL (and done loss/accuracy) per epoch
-          samples/           real next frames beside decoded predictions; dream.gif at the end
+          log.csv, loss.png  training and held-out NLL or MSE (and done loss/accuracy) per epoch
+          samples/           real next frames beside decoded predictions; dream.gif at the end (latents)
           snapshot.npz       weights, Adam state, RNG and epoch, to resume from
 
 Teacher forcing on whole rollouts in batches (padded and masked), truncated backprop every
---sequence_length steps, z resampled from mu and logvar every epoch.
+--sequence_length steps, z resampled from mu and logvar every epoch. The no-vision Pommerman
+Models (thesis 4.3.1.3) read the scaled 375-value frame s_t and the one-hot action and predict
+s_{t+1} with the squared error (--model_input frames --model_output mse).
 
     python model.py --tag dtc/mdn-lstm
     python model.py --tag dtc/mdn-dnc
+    python model.py --tag ptc/no-vision/model-dnc
 """
 
 from __future__ import annotations
@@ -25,32 +30,38 @@ import torch
 from tqdm import tqdm
 
 from envs import game_spec
+from envs.pommerman.constants import NUM_ACTIONS
+from envs.pommerman.frame import FRAME_SIZE
 from worldmodels import seeding
 from worldmodels.artefacts import save_npz, trained_epochs
 from worldmodels.checkpoints import load_snapshot, module_arrays, save_snapshot
-from worldmodels.data import Episode, episode_batch, load_episode
+from worldmodels.data import Episode, episode_batch, load_episode, load_frame_episode
 from worldmodels.devices import set_threads, torch_device
 from worldmodels.dream import dream, scripted_actions
 from worldmodels.errors import UserError, report_errors
 from worldmodels.executors import make_executor
 from worldmodels.layout import prepare_stage, recorded_settings_agree, stage_dir, upstream_settings
-from worldmodels.logs import CSVLog
+from worldmodels.logs import CSVLog, read_log
 from worldmodels.mdnrnn import MODEL_FILE, build_model, model_loss
 from worldmodels.media import collage, upscale, write_gif, write_png
 from worldmodels.plots import plot_log
 from worldmodels.rollouts import load_frames, rollout_ids, rollout_path
 from worldmodels.sampler import draw, sample_mixture
 from worldmodels.settings import ModelSettings, resolve, to_dict
-from worldmodels.vae import VISION_FILE, load_vision, tensor_to_frames
+from worldmodels.state_frames import board_images, decode, part_correct
+from worldmodels.vae import VISION_FILE, load_vision
 
 STAGE = "model"
 
 
 def model_dims(settings: ModelSettings) -> tuple[int, int]:
-    """z_dim (from the Vision unless given, and it must agree) and the game's action size."""
-    if settings.model_input != "latents" or settings.model_output != "mdn":
-        raise UserError(f"--model_input {settings.model_input} --model_output {settings.model_output}: "
-                        "the no-vision Pommerman models come with the Pommerman rollouts")
+    """The size of what the Model reads and predicts and of its action input: z_dim (from the Vision
+    unless given, and it must agree) and the game's action size; for raw frames 375 and 6 (one-hot)."""
+    if settings.model_input == "frames":
+        return frame_dims(settings)
+    if settings.model_output != "mdn":
+        raise UserError(f"--model_output {settings.model_output}: the Model predicts latents with an MDN; "
+                        "the MSE model predicts raw Pommerman frames (with --model_input frames)")
     vision_folder = stage_dir(settings, "vision")
     vision = upstream_settings(vision_folder, "vision")
     if settings.z_dim is not None and settings.z_dim != vision["z_dim"]:
@@ -59,13 +70,33 @@ def model_dims(settings: ModelSettings) -> tuple[int, int]:
     return vision["z_dim"], game_spec(settings.game).action_dim
 
 
+def frame_dims(settings: ModelSettings) -> tuple[int, int]:
+    """The no-vision Model's sizes (thesis 4.3.1.3): the 375-value frame in and out, one-hot actions."""
+    if game_spec(settings.game).pixels:
+        raise UserError(f"--model_input frames: raw frames are Pommerman's 375-value states; --game "
+                        f"{settings.game} needs --model_input latents (a Vision's z)")
+    if settings.model_output != "mse":
+        raise UserError(f"--model_output {settings.model_output}: with --model_input frames the Model predicts "
+                        "the next frame directly (--model_output mse, thesis 4.3.1.3)")
+    if settings.z_dim not in (None, FRAME_SIZE):
+        raise UserError(f"--z_dim {settings.z_dim}: with --model_input frames the Model reads and predicts "
+                        f"the {FRAME_SIZE}-value frame; leave --z_dim out")
+    return FRAME_SIZE, NUM_ACTIONS
+
+
 def load_episodes(settings: ModelSettings) -> list[Episode]:
-    """Every rollout's actions and latents (small enough to hold: 0.5 KB per frame at z = 64)."""
+    """Every rollout's actions and latents (small enough to hold: 0.5 KB per frame at z = 64), or its
+    raw frames (375 bytes per frame)."""
     rollouts, latents = stage_dir(settings, "random_rollouts"), stage_dir(settings, "vision") / "latents"
     ids = rollout_ids(rollouts)
-    missing = [i for i in ids if not (latents / rollout_path(latents, i).name).exists()]
     if not ids:
         raise UserError(f"{rollouts}: no rollout files; run random_rollouts.py first")
+    if settings.model_input == "frames":
+        jobs = [(i, str(rollout_path(rollouts, i))) for i in ids]
+        with make_executor(settings.cores, len(jobs)) as executor:
+            loaded = dict(executor.map_unordered(load_frame_episode, jobs))
+        return [loaded[i] for i in range(len(jobs))]
+    missing = [i for i in ids if not (latents / rollout_path(latents, i).name).exists()]
     if missing:
         raise UserError(f"{rollout_path(latents, missing[0])}: no latents for {len(missing)} rollouts; "
                         "run vision.py first")
@@ -81,6 +112,11 @@ def split(episodes: list[Episode], fraction: float, seed: int) -> tuple[list[Epi
     held = min(len(episodes) - 1, max(1 if fraction > 0 else 0, round(fraction * len(episodes))))
     order = seeding.generator(seed, seeding.MODEL, 2).permutation(len(episodes))
     return [episodes[i] for i in sorted(order[held:])], [episodes[i] for i in sorted(order[:held])]
+
+
+def loss_name(model) -> str:
+    """What the prediction loss is called in logs: the MDN's NLL, or the MSE of the frame model."""
+    return "mse" if model.output == "mse" else "nll"
 
 
 def tensors(batch, device):
@@ -114,27 +150,34 @@ def train_epoch(model, optimizer, episodes, settings: ModelSettings, epoch: int,
             sums += np.array([loss.item(), nll.item(), done_loss.item()]) * n
             steps += n
         bar.update(int(batch.mask.sum()))
-    return dict(zip(["loss", "nll", "done_loss"], sums / max(steps, 1), strict=True)) | {"steps": steps}
+    return dict(zip(["loss", loss_name(model), "done_loss"], sums / max(steps, 1), strict=True)) | {"steps": steps}
 
 
 @torch.no_grad()
 def evaluate(model, episodes, settings: ModelSettings, device) -> dict:
-    """Held-out NLL with z = mu, and the done head's accuracy at 0.5."""
+    """Held-out NLL with z = mu (or MSE), the done head's accuracy at 0.5, and for raw frames the mean
+    share of the parts of thesis 4.3.2.2 predicted right."""
+    name = loss_name(model)
     if not episodes:
-        return {"val_nll": float("nan"), "val_done_accuracy": float("nan")}
+        return {f"val_{name}": float("nan"), "val_done_accuracy": float("nan"), "val_parts_accuracy": float("nan")}
     model.eval()
-    sums, steps, correct = 0.0, 0, 0
+    sums, steps, correct, parts = 0.0, 0, 0, 0.0
     for start in range(0, len(episodes), settings.batch_size):
         z, a, done, mask = tensors(episode_batch(episodes[start:start + settings.batch_size], None), device)
         prediction, _ = model(z[:-1], a)
-        _, nll, _ = model_loss(prediction, z[1:], None, mask)
+        _, loss, _ = model_loss(prediction, z[1:], None, mask)
         n = int(mask.sum())
-        sums, steps = sums + nll.item() * n, steps + n
+        sums, steps = sums + loss.item() * n, steps + n
         if prediction.done_logit is not None:
-            correct += int((((prediction.done_logit > 0) == done) & mask).sum())
+            correct += int((((model.done_probability(prediction.done_logit) > 0.5) == done) & mask).sum())
+        if settings.model_input == "frames":
+            valid = mask.cpu().numpy()
+            predicted, real = decode(prediction.mean.cpu().numpy()[valid]), decode(z[1:].cpu().numpy()[valid])
+            parts += part_correct(predicted, real).mean(1).sum()
     model.train()
     accuracy = correct / steps if model.done is not None else float("nan")
-    return {"val_nll": sums / steps, "val_done_accuracy": accuracy}
+    return {f"val_{name}": sums / steps, "val_done_accuracy": accuracy,
+            "val_parts_accuracy": parts / steps if settings.model_input == "frames" else float("nan")}
 
 
 @torch.no_grad()
@@ -148,9 +191,22 @@ def prediction_collage(model, vae, episode: Episode, frames: np.ndarray, setting
     uniforms, normals = draw(rng, n, settings.z_dim, mixture.logpi.shape[-2] == 1)
     z = sample_mixture(*(m[:, 0].cpu().numpy() for m in mixture), uniforms, normals, settings.sample_temperature)
     decoded = vae.decode(torch.as_tensor(z, dtype=torch.float32)).clamp(0, 1)
-    predicted = tensor_to_frames(decoded)
+    predicted = vae.tensor_to_frames(decoded)
     every = max(1, n // 8)
-    return upscale(collage([frames[1:n + 1:every][:8], predicted[::every][:8]]), 2)
+    rows = [frames[1:n + 1:every][:8], predicted[::every][:8]]
+    return upscale(collage([vae.frames_to_images(row) for row in rows]), 2)
+
+
+@torch.no_grad()
+def frame_collage(model, episode: Episode, device, steps: int = 64) -> np.ndarray:
+    """Rows: the real boards of s_{t+1} and the boards of the decoded predictions given the real history."""
+    n = min(steps, len(episode.actions))
+    prediction, _ = model(torch.as_tensor(episode.inputs(None)[:n, None], device=device),
+                          torch.as_tensor(episode.actions[:n, None], device=device))
+    every = max(1, n // 8)
+    real = episode.states[1:n + 1:every][:8].astype(np.int64)
+    predicted = decode(prediction.mean[:, 0].cpu().numpy())[::every][:8]
+    return upscale(collage([board_images(real), board_images(predicted)]), 2)
 
 
 @torch.no_grad()
@@ -161,7 +217,7 @@ def dream_gif(model, vae, episode: Episode, settings: ModelSettings, path: Path,
     z, alive = dream(model, episode.mu[:1], actions, settings.sample_temperature, rng)
     length = int(alive[:, 0].sum())
     decoded = vae.decode(torch.as_tensor(z[:length, 0])).clamp(0, 1)
-    write_gif(path, tensor_to_frames(decoded), fps=30, scale=4)
+    write_gif(path, vae.frames_to_images(vae.tensor_to_frames(decoded)), fps=30, scale=4)
     return length
 
 
@@ -192,11 +248,15 @@ def main(argv: list[str] | None = None) -> Path:
         progress, _ = load_snapshot(snapshot, model, optimizer, generator)
         print(f"resuming from {snapshot} after epoch {progress['epoch']}")
 
-    # 3. Train, epoch by epoch, logging the held-out NLL.
-    vae, _ = load_vision(stage_dir(settings, "vision") / VISION_FILE)
+    # 3. Train, epoch by epoch, logging the held-out NLL (or MSE).
+    frames = settings.model_input == "frames"
+    vae = None if frames else load_vision(stage_dir(settings, "vision") / VISION_FILE)[0]
     sample = validation[0] if validation else train_set[0]
-    sample_frames = load_frames(str(rollout_path(stage_dir(settings, "random_rollouts"), sample.rollout_id)))
-    columns = ["epoch", "loss", "nll", "done_loss", "val_nll", "val_done_accuracy", "steps_per_s"]
+    sample_frames = None if frames else load_frames(str(rollout_path(stage_dir(settings, "random_rollouts"),
+                                                                     sample.rollout_id)))
+    name = loss_name(model)
+    columns = ["epoch", "loss", name, "done_loss", f"val_{name}", "val_done_accuracy",
+               *(["val_parts_accuracy"] if frames else []), "steps_per_s"]
     total_steps = settings.epoch * sum(len(e.actions) for e in train_set)
     with CSVLog(folder / "log.csv", columns) as log, \
             tqdm(total=total_steps, initial=progress["epoch"] * total_steps // settings.epoch, unit="step",
@@ -207,24 +267,37 @@ def main(argv: list[str] | None = None) -> Path:
             row |= evaluate(model, validation, settings, device)
             log.write({"epoch": epoch + 1, "steps_per_s": f"{row['steps'] / (time.perf_counter() - start):.0f}",
                        **{k: f"{row[k]:.4f}" for k in columns[1:-1]}})
-            bar.set_postfix(nll=f"{row['nll']:.2f}", val_nll=f"{row['val_nll']:.2f}")
+            bar.set_postfix({name: f"{row[name]:.4g}", f"val_{name}": f"{row[f'val_{name}']:.4g}"})
             progress = {"epoch": epoch + 1}
             if progress["epoch"] % settings.snapshot_interval == 0 or progress["epoch"] == settings.epoch:
                 model.cpu()
                 write_png(folder / "samples" / f"epoch_{epoch + 1:04d}.png",
+                          frame_collage(model, sample, "cpu") if frames else
                           prediction_collage(model, vae, sample, sample_frames, settings, "cpu"))
                 model.to(device)
                 save_snapshot(snapshot, model, optimizer, generator, progress, described)
 
-    # 4. The Model, its curves and a dream under scripted actions.
+    # 4. The Model, its curves and (latents) a dream under scripted actions.
     model.cpu().eval()
     save_npz(folder / MODEL_FILE, module_arrays(model), described)
-    plot_log(folder / "log.csv", "epoch", ["nll", "val_nll"], folder / "loss.png",
-             title=f"MDN-{settings.model_type.upper()} ({settings.game})")
+    plot_log(folder / "log.csv", "epoch", [name, f"val_{name}", *(["val_parts_accuracy"] if frames else [])],
+             folder / "loss.png", title=(f"{settings.model_type.upper()} on raw frames, MSE ({settings.game})"
+                                         if frames else f"MDN-{settings.model_type.upper()} ({settings.game})"))
+    if frames:
+        print(f"Model in {folder / MODEL_FILE}; held-out MSE {last_logged(folder, f'val_{name}')}, parts "
+              f"predicted right {last_logged(folder, 'val_parts_accuracy')} (python -m worldmodels.dnc_vs_lstm "
+              "compares the LSTM and DNC Models)")
+        return folder
     length = dream_gif(model, vae, sample, settings, folder / "samples" / "dream.gif")
     print(f"Model in {folder / MODEL_FILE}; a dream under scripted actions lasted {length - 1} steps "
           f"({folder / 'samples' / 'dream.gif'})")
     return folder
+
+
+def last_logged(folder: Path, column: str) -> str:
+    """The last logged value of `column` (a resumed, complete run trains no epoch to report)."""
+    rows = read_log(folder / "log.csv")
+    return rows[-1][column] if rows else "nan"
 
 
 if __name__ == "__main__":

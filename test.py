@@ -9,7 +9,8 @@ Writes  DATA_DIR/GAME/EXPERIMENT/test/
 `--rollouts` episodes in parallel worker processes, each with its own seed; the mean, standard
 deviation, best and worst cumulative reward are printed as a table beside the random agent's when
 that has been tested. The random agent (thesis 4.1.1.5) uses the trained Vision and Model with
-controller weights drawn from N(0, 1), new ones for every episode.
+controller weights drawn from N(0, 1), new ones for every episode. Pommerman tests the controller
+pair's win rate against SimpleAgents (thesis 4.3.1.5; worldmodels/team_stages.py).
 
     python test.py --tag dtc/mdn-lstm
     python test.py --tag dtc/mdn-lstm --random_agent
@@ -35,6 +36,7 @@ from worldmodels.mdnrnn import MODEL_FILE
 from worldmodels.media import write_gif
 from worldmodels.policy import ControllerShape, controller_shape
 from worldmodels.settings import ControllerSettings, TestSettings, resolve
+from worldmodels.team_stages import is_team_folder, pair_win_rate, print_win_rates
 from worldmodels.vae import VISION_FILE
 
 STAGE = "test"
@@ -78,6 +80,8 @@ def summary(rewards: np.ndarray) -> dict:
 
 def print_table(folder: Path) -> None:
     """The results of the agent and of the random agent, side by side (thesis Tables 5.1, 5.2)."""
+    if is_team_folder(folder):
+        return print_win_rates(folder)
     print(f"\n{'agent':<16}{'episodes':>9}{'mean':>10}{'std':>9}{'best':>9}{'worst':>9}")
     for name, file in (("random agent", "random_agent.npz"), ("trained agent", "results.npz")):
         if (folder / file).exists():
@@ -97,6 +101,8 @@ def is_complete(settings: TestSettings) -> bool:
 def main(argv: list[str] | None = None) -> dict:
     # 1. Settings, and the Vision, Model and Controller to test.
     settings = resolve(STAGE, argv, __doc__)
+    if settings.game == "PommeTeamCompetition":  # the pair's win rate against SimpleAgents (thesis 4.3.1.5)
+        return pair_win_rate(settings, controller_settings(settings))
     vision_path = stage_dir(settings, "vision") / VISION_FILE
     model_path = stage_dir(settings, "model") / MODEL_FILE
     for path, stage in ((vision_path, "vision"), (model_path, "model")):

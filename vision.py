@@ -1,14 +1,19 @@
-"""Stage 2: train the Vision, a convolutional VAE, on the random rollouts (thesis 3.1.2; Tables 4.1, 4.4).
+"""Stage 2: train the Vision on the random rollouts (thesis 3.1.2, 4.3.1.2; Tables 4.1, 4.4, 4.8, 4.9).
+
+The Vision is the World Models ConvVAE for the pixel games (`--vision_type cvae`), and for
+Pommerman's 375-value state frames the dense VAE (`vae`, Table 4.8) or autoencoder (`ae`, Table 4.9).
 
 Reads   DATA_DIR/GAME/EXPERIMENT/random_rollouts/rollout_NNNNNN.npz   (or --rollouts_from's)
 Writes  DATA_DIR/GAME/EXPERIMENT/vision/
-          vision.npz                 the ConvVAE's weights + settings
+          vision.npz                 the Vision's weights + settings
           latents/rollout_NNNNNN.npz mu, logvar (T+1, z) float32 of every frame of every rollout
           log.csv, loss.png          the losses every --snapshot_interval iterations
           samples/iteration_N.png    originals, reconstructions and decoded random z
           snapshot.npz               weights, Adam state, RNG and position, to resume from
 
     python vision.py --tag dtc/mdn-lstm
+    python vision.py --tag ptc/mdn-lstm            # the dense VAE; then the test of Table 5.3:
+    python -m worldmodels.state_reconstruction --tag ptc/mdn-lstm --compare ptc/vision-ae/mdn-lstm
 """
 
 from __future__ import annotations
@@ -35,27 +40,24 @@ from worldmodels.media import collage, upscale, write_png
 from worldmodels.plots import plot_log
 from worldmodels.rollouts import load_frames, rollout_ids, rollout_path
 from worldmodels.settings import VisionSettings, identity, resolve, to_dict
-from worldmodels.vae import (
-    VISION_FILE,
-    build_vision,
-    encode_rollout,
-    frames_to_tensor,
-    save_vision,
-    tensor_to_frames,
-    vae_loss,
-)
+from worldmodels.vae import VISION_FILE, build_vision, encode_rollout, save_vision, vae_loss
 
 STAGE = "vision"
 SAMPLES = 8  # frames in each sample collage
 
 
 def rollout_files(settings: VisionSettings) -> list[Path]:
-    """The rollouts to train on; they must be 64x64 frames of this game."""
+    """The rollouts to train on: 64x64 frames for the ConvVAE, Pommerman's states for the dense Visions."""
+    pixels = game_spec(settings.game).pixels
+    if pixels and settings.vision_type != "cvae":
+        raise UserError(f"--vision_type {settings.vision_type}: the dense VAE and AE are for Pommerman's "
+                        f"375-value states; {settings.game}'s rollouts are pixel frames (use --vision_type cvae)")
+    if not pixels and settings.vision_type == "cvae":
+        raise UserError(f"--vision_type cvae: the ConvVAE needs pixel frames; {settings.game}'s rollouts are "
+                        "375-value states (use --vision_type vae or ae, Tables 4.8, 4.9)")
     folder = stage_dir(settings, "random_rollouts")
     upstream = upstream_settings(folder, "random_rollouts")
-    if not game_spec(settings.game).pixels:
-        raise UserError(f"--game {settings.game}: the ConvVAE needs pixel frames")
-    if upstream.get("frame_resize") != 64:
+    if pixels and upstream.get("frame_resize") != 64:
         raise UserError(f"{folder / 'settings.json'}: frames are {upstream.get('frame_resize')} pixels wide; "
                         "the ConvVAE needs --frame_resize 64")
     paths = [rollout_path(folder, i) for i in rollout_ids(folder)]
@@ -65,13 +67,14 @@ def rollout_files(settings: VisionSettings) -> list[Path]:
 
 
 def sample_collage(vae, frames: np.ndarray, z: torch.Tensor, device) -> np.ndarray:
-    """Rows: originals, their reconstructions (from mu), decoded random z (thesis Figure 3.2)."""
+    """Rows: originals, their reconstructions (from mu), decoded random z (thesis Figure 3.2); a
+    Pommerman frame is shown as its board."""
     vae.eval()
     with torch.no_grad():
-        mu, _ = vae.encode(frames_to_tensor(frames, device))
-        rows = [frames, tensor_to_frames(vae.decode(mu)), tensor_to_frames(vae.decode(z))]
+        mu, _ = vae.encode(vae.frames_to_tensor(frames, device))
+        rows = [frames, vae.tensor_to_frames(vae.decode(mu)), vae.tensor_to_frames(vae.decode(z))]
     vae.train()
-    return upscale(collage(rows), 2)
+    return upscale(collage([vae.frames_to_images(row) for row in rows]), 2)
 
 
 def is_complete(settings: VisionSettings) -> bool:
@@ -84,7 +87,7 @@ def is_complete(settings: VisionSettings) -> bool:
 
 
 def train(settings: VisionSettings, folder: Path, paths: list[Path], device: torch.device) -> None:
-    """Train the ConvVAE (thesis 3.1.2), resuming from the snapshot if there is one."""
+    """Train the Vision (thesis 3.1.2, 4.3.1.2), resuming from the snapshot if there is one."""
     torch.manual_seed(settings.seed)  # the initial weights
     vae = build_vision(to_dict(settings)).to(device).to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(vae.parameters(), lr=settings.learning_rate)
@@ -100,7 +103,7 @@ def train(settings: VisionSettings, folder: Path, paths: list[Path], device: tor
     fixed = load_frames(str(paths[0]))
     fixed = fixed[np.linspace(0, len(fixed) - 1, SAMPLES).astype(int)]
     fixed_z = torch.randn(SAMPLES, settings.z_dim, generator=torch.Generator().manual_seed(settings.seed)).to(device)
-    use_bf16 = bf16_supported(device)
+    use_bf16 = vae.autocast_bf16 and bf16_supported(device)
     with make_executor(settings.cores) as executor:
         stream = FrameStream(paths, settings.batch_size, settings.chunk_rollouts, settings.seed,
                              executor if executor.workers > 1 else None)
@@ -114,10 +117,11 @@ def train(settings: VisionSettings, folder: Path, paths: list[Path], device: tor
                 resume = epoch == progress["epoch"]
                 for batch in stream.epoch(epoch, progress["chunk"] if resume else 0,
                                           progress["batch"] if resume else 0):
-                    x = frames_to_tensor(batch.frames, device)
+                    x = vae.frames_to_tensor(batch.frames, device)
                     with autocast(device, use_bf16):
                         reconstruction, mu, logvar = vae(x, generator)
-                        loss, r_loss, kl = vae_loss(x, reconstruction, mu, logvar, settings.kl_tolerance)
+                        loss, r_loss, kl = vae_loss(x, reconstruction, mu, logvar, settings.kl_tolerance,
+                                                    vae.variational)
                     if not math.isfinite(loss.item()):
                         raise UserError(f"NaN loss at epoch {epoch + 1}, batch {progress['iteration'] + 1}; "
                                         f"the last good snapshot {snapshot} is kept (try a lower --learning_rate)")
@@ -145,7 +149,7 @@ def train(settings: VisionSettings, folder: Path, paths: list[Path], device: tor
     save_snapshot(snapshot, vae, optimizer, generator, progress, to_dict(settings))
     if (folder / "log.csv").stat().st_size > 60:
         plot_log(folder / "log.csv", "iteration", ["loss", "reconstruction", "kl"], folder / "loss.png",
-                 title=f"Vision ({settings.game}, z = {settings.z_dim})")
+                 title=f"Vision {settings.vision_type} ({settings.game}, z = {settings.z_dim})")
 
 
 def encode_latents(settings: VisionSettings, folder: Path, paths: list[Path]) -> None:
@@ -169,8 +173,8 @@ def main(argv: list[str] | None = None) -> Path:
     device = torch_device(settings.gpu)
     set_threads(settings.cores)
 
-    # 2. Train the ConvVAE on frames shuffled across rollouts, chunk by chunk.
-    train(settings, folder, paths, device)
+    # 2. Train the Vision on frames shuffled across rollouts, chunk by chunk.
+    train(settings, folder, paths[:settings.train_rollouts], device)
 
     # 3. Pre-compute mu and logvar of every frame for the Model (thesis 3.1.2).
     encode_latents(settings, folder, paths)

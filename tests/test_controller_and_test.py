@@ -202,3 +202,24 @@ def test_killing_a_dask_worker_mid_generation_gives_the_same_controller(trained,
     assert killed is not None, "no Dask worker was seen playing an episode"
     assert "error" not in outcome, outcome.get("error")
     assert_same_arrays(load_npz(unbroken / "controller.npz"), load_npz(outcome["folder"] / "controller.npz"))
+
+
+def test_the_done_probability_is_calibrated_for_the_positive_weight():
+    """The logit that minimises the weighted done loss on labels of rate p is read back as p."""
+    from torch.nn import functional as F
+
+    model = MDNRNN(2, 1, 4, 1, predict_done=True, done_pos_weight=10.0)
+    labels = (torch.arange(1000) % 5 == 0).float()  # p = 0.2
+    logit = torch.zeros(1, requires_grad=True)
+    optimizer = torch.optim.LBFGS([logit], max_iter=100)
+
+    def closure():
+        optimizer.zero_grad()
+        loss = F.binary_cross_entropy_with_logits(logit.expand(1000), labels, pos_weight=torch.tensor(10.0))
+        loss.backward()
+        return loss
+
+    optimizer.step(closure)
+    assert torch.sigmoid(logit).item() > 0.7  # the raw head would call this step a death
+    assert model.done_probability(logit.detach()).item() == pytest.approx(0.2, abs=1e-3)
+    assert MDNRNN(2, 1, 4, 1, predict_done=True).done_probability(torch.zeros(1)).item() == 0.5

@@ -5,6 +5,10 @@ in subprocesses. `FrameStream` does that for the Vision: each epoch it shuffles 
 reads them `chunk_rollouts` at a time (the next chunk loads in worker processes while the current
 one trains), and shuffles the frames of a chunk across its rollouts. Every order derives from the
 seed and the epoch, so a resumed run sees the same batches as an unbroken one.
+
+The Model holds whole rollouts as `Episode`s (latents and actions; with `--model_input frames` the
+raw Pommerman frames as uint8 and the actions one-hot, thesis 4.3.1.3) and trains on padded,
+masked batches of them (`episode_batch`).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ class Batch:
     epoch: int
     chunk: int  # index of the chunk in this epoch's plan
     index: int  # index of the batch in its chunk
-    frames: np.ndarray  # (B, H, W, 3) uint8
+    frames: np.ndarray  # (B, H, W, 3) uint8 pixel frames, or (B, 375) uint8 Pommerman states
 
 
 class FrameStream:
@@ -88,13 +92,29 @@ class FrameStream:
 
 @dataclass(frozen=True)
 class Episode:
-    """One rollout as the Model sees it: latents of its T+1 frames, its T actions and terminations."""
+    """One rollout as the Model sees it: the latents of its T+1 frames (or, with `--model_input
+    frames`, the raw Pommerman frames), its T actions and terminations."""
 
     rollout_id: int
-    mu: np.ndarray  # (T+1, z) float32
-    logvar: np.ndarray  # (T+1, z) float32
-    actions: np.ndarray  # (T, A) float32
+    mu: np.ndarray | None  # (T+1, z) float32 the Vision's latents; None for raw frames
+    logvar: np.ndarray | None  # (T+1, z) float32
+    actions: np.ndarray  # (T, A) float32, as the Model reads them (one-hot for Pommerman frames)
     terminated: np.ndarray  # (T,) bool
+    states: np.ndarray | None = None  # (T+1, 375) uint8 raw Pommerman frames (thesis 4.3.1.3)
+
+    @property
+    def input_dim(self) -> int:
+        return (self.mu if self.states is None else self.states).shape[1]
+
+    def inputs(self, rng: np.random.Generator | None) -> np.ndarray:
+        """(T+1, D) float32: the scaled raw frames, else z ~ N(mu, sigma) with `rng` (thesis 3.1.3) or mu."""
+        if self.states is not None:
+            from worldmodels.state_frames import scale
+
+            return scale(self.states)
+        if rng is None:
+            return self.mu
+        return self.mu + np.exp(0.5 * self.logvar) * rng.standard_normal(self.mu.shape, np.float32)
 
 
 def load_episode(job: tuple[int, str, str, int, int]) -> Episode:
@@ -124,26 +144,47 @@ def load_episode(job: tuple[int, str, str, int, int]) -> Episode:
     return Episode(rollout_id, latents["mu"], latents["logvar"], actions, terminated)
 
 
+def one_hot_actions(actions: np.ndarray, count: int) -> np.ndarray:
+    """(T, 1) discrete actions 0..count-1 (Pommerman's) -> (T, count) float32 one-hot rows."""
+    return np.eye(count, dtype=np.float32)[np.asarray(actions[:, 0], np.int64)]
+
+
+def load_frame_episode(job: tuple[int, str]) -> Episode:
+    """Task: one Pommerman rollout as raw frames (`states`) and one-hot actions, checked (thesis 4.3.1.3)."""
+    from envs.pommerman.constants import NUM_ACTIONS
+    from worldmodels.artefacts import load_npz
+    from worldmodels.errors import UserError
+    from worldmodels.rollouts import state_rollout_schema
+
+    rollout_id, rollout = job
+    data = load_npz(rollout, state_rollout_schema())
+    actions = data["actions"]
+    if not np.all((actions == np.rint(actions)) & (actions >= 0) & (actions < NUM_ACTIONS)):
+        raise UserError(f"{rollout}: 'actions' must be Pommerman's actions 0..{NUM_ACTIONS - 1}")
+    return Episode(rollout_id, None, None, one_hot_actions(actions, NUM_ACTIONS), data["terminated"],
+                   states=data["states"])
+
+
 @dataclass
 class EpisodeBatch:
     """Whole episodes padded to the longest: time-major arrays."""
 
-    z: np.ndarray  # (T+1, B, z) the sampled latents
+    z: np.ndarray  # (T+1, B, D) the Model's inputs: sampled latents z, or scaled raw frames
     actions: np.ndarray  # (T, B, A)
     done: np.ndarray  # (T, B) the episode ended after this step
     mask: np.ndarray  # (T, B) the step is inside its episode
 
 
 def episode_batch(episodes: Sequence[Episode], rng: np.random.Generator | None) -> EpisodeBatch:
-    """Pad `episodes` into one batch; z ~ N(mu, sigma) with `rng` (thesis 3.1.3), or z = mu if None."""
+    """Pad `episodes` into one batch; z ~ N(mu, sigma) with `rng` (thesis 3.1.3), or z = mu if None
+    (raw frames are the same either way)."""
     T = max(len(e.actions) for e in episodes)
-    B, z_dim, A = len(episodes), episodes[0].mu.shape[1], episodes[0].actions.shape[1]
-    batch = EpisodeBatch(np.zeros((T + 1, B, z_dim), np.float32), np.zeros((T, B, A), np.float32),
+    B, D, A = len(episodes), episodes[0].input_dim, episodes[0].actions.shape[1]
+    batch = EpisodeBatch(np.zeros((T + 1, B, D), np.float32), np.zeros((T, B, A), np.float32),
                          np.zeros((T, B), bool), np.zeros((T, B), bool))
     for b, e in enumerate(episodes):
         n = len(e.actions)
-        z = e.mu if rng is None else e.mu + np.exp(0.5 * e.logvar) * rng.standard_normal(e.mu.shape, np.float32)
-        batch.z[:n + 1, b] = z
+        batch.z[:n + 1, b] = e.inputs(rng)
         batch.actions[:n, b] = e.actions
         batch.done[:n, b] = e.terminated
         batch.mask[:n, b] = True

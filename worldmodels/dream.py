@@ -33,7 +33,8 @@ def scripted_actions(game: str, steps: int) -> np.ndarray:
     """The pre-defined actions of the dream GIFs (thesis 5.2.2): (steps, A) float32.
 
     Take Cover: left for 100 steps, then right for 100, repeated. CarRacing: accelerate for 50
-    steps, then steer left for 25 and right for 25 while easing off, repeated.
+    steps, then steer left for 25 and right for 25 while easing off, repeated. Pommerman: walk up,
+    right, down and left for 10 steps each, repeated.
     """
     t = np.arange(steps)
     if game == "DoomTakeCover":
@@ -44,6 +45,8 @@ def scripted_actions(game: str, steps: int) -> np.ndarray:
         steer = np.where(phase < 50, 0.0, np.where(phase < 75, -1.0, 1.0))
         gas = np.where(phase < 50, 1.0, 0.3)
         return np.stack([steer, gas, np.zeros(steps)], axis=1).astype(np.float32)
+    if game == "PommeTeamCompetition":  # the action index: up, right, down, left for 10 steps each
+        return np.array([1, 4, 2, 3], np.float32)[(t // 10) % 4, None]
     raise ValueError(f"scripted_actions: no script for {game!r}")
 
 
@@ -72,7 +75,7 @@ def dream(model, z0: np.ndarray, actions: np.ndarray, temperature: float, rng: n
                                   mixture.logsigma.cpu().numpy(), uniforms, normals, temperature)
         alive[t + 1] = running
         if prediction.done_logit is not None:
-            running &= torch.sigmoid(prediction.done_logit).cpu().numpy() <= done_threshold
+            running &= model.done_probability(prediction.done_logit).cpu().numpy() <= done_threshold
         if not running.any():
             break
     return z, alive
@@ -119,7 +122,7 @@ def dream_returns(model, shape, params: np.ndarray, z0: np.ndarray, max_steps: i
             trace.append(z_next[0])
         keep = np.ones(len(alive), bool)
         if prediction.done_logit is not None:
-            keep = (torch.sigmoid(prediction.done_logit) <= done_threshold).cpu().numpy()
+            keep = (model.done_probability(prediction.done_logit) <= done_threshold).cpu().numpy()
         if not keep.any():
             break
         if not keep.all():

@@ -5,6 +5,10 @@ The recurrent layer is an LSTM (the MDN-LSTM) or a DNC (the MDN-DNC) with the sa
 the logit of "done" (the episode ends after this step, thesis 3.1.3). Time-major, like `nn.LSTM`:
 inputs (T, B, .), states with one row per sample.
 
+The no-vision Pommerman Models (thesis 4.3.1.3, 4.3.2.1) are the same network with `z` the scaled
+375-value raw frame s_t (`worldmodels.state_frames`), `a` the one-hot action, and `output="mse"`:
+a linear layer predicting s_{t+1} directly in place of the MDN, trained with the squared error.
+
 Both recurrent layers expose what the World Models controller reads (thesis 3.3.2): `state.h`
 and `state.c` (B, H), the (controller) LSTM's hidden and cell state; the DNC's state also holds
 its read vectors `state.r` (B, R, W).
@@ -12,6 +16,7 @@ its read vectors `state.r` (B, R, W).
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -92,12 +97,13 @@ class Prediction(NamedTuple):
 
 
 class MDNRNN(nn.Module):
-    """[z_t, a_t] -> recurrent layer -> mixture over z_{t+1} (and the done logit)."""
+    """[z_t, a_t] -> recurrent layer -> mixture over z_{t+1}, or with `output="mse"` z_{t+1} itself
+    (and the done logit)."""
 
     def __init__(self, z_dim: int, action_dim: int, hidden_dim: int = 256, mixtures: int = 5,
                  layout: str = "per_dimension", model_type: str = "lstm", predict_done: bool = False,
                  memory_slots: int = 256, memory_width: int = 64, read_heads: int = 4, sparse_k: int = 0,
-                 output: str = "mdn"):
+                 output: str = "mdn", done_pos_weight: float = 1.0):
         super().__init__()
         self.z_dim, self.action_dim, self.hidden_dim = z_dim, action_dim, hidden_dim
         self.model_type, self.output = model_type, output
@@ -110,9 +116,16 @@ class MDNRNN(nn.Module):
         self.mdn = MDNHead(hidden_dim, z_dim, mixtures, layout) if output == "mdn" else None
         self.linear = nn.Linear(hidden_dim, z_dim) if output == "mse" else None
         self.done = nn.Linear(hidden_dim, 1) if predict_done else None
+        # The done head is trained with the positive class weighted by done_pos_weight (w), which
+        # inflates its odds w-fold: the calibrated log-odds are the logit minus log w.
+        self.done_log_weight = math.log(done_pos_weight)
 
     def initial_state(self, batch: int, device=None, **kwargs):
         return self.core.initial_state(batch, device=device, **kwargs)
+
+    def done_probability(self, done_logit: torch.Tensor) -> torch.Tensor:
+        """P(the episode ends after this step), calibrated for the training's done_pos_weight."""
+        return torch.sigmoid(done_logit - self.done_log_weight)
 
     def forward(self, z: torch.Tensor, a: torch.Tensor, state=None) -> tuple[Prediction, object]:
         """`z` (T, B, z), `a` (T, B, A) -> Prediction of step t+1 for each t, new state."""
@@ -135,16 +148,17 @@ def model_loss(prediction: Prediction, target: torch.Tensor, done: torch.Tensor 
                done_pos_weight: float = 10.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The training loss over the valid steps: (total, prediction loss, done loss), batch means.
 
-    prediction loss: the MDN's NLL of z_{t+1} summed over dimensions (eq. 3.1), or the squared error
-    summed over dimensions for an MSE model; done loss: sigmoid cross-entropy with `done_pos_weight`
-    on the positive class (deaths are rare). `mask` (T, B) marks steps inside an episode.
+    prediction loss: the MDN's NLL of z_{t+1} summed over dimensions (eq. 3.1), or for an MSE model the
+    mean squared error over the values of z_{t+1} (thesis 4.3.1.3: "trained using Mean Squared Error");
+    done loss: sigmoid cross-entropy with `done_pos_weight` on the positive class (deaths are rare).
+    `mask` (T, B) marks steps inside an episode; padded steps count for nothing.
     """
     weights = mask.float()
     count = weights.sum().clamp(min=1.0)
     if prediction.mixture is not None:
         per_step = mdn_nll(prediction.mixture, target)
     else:
-        per_step = (prediction.mean - target).pow(2).sum(-1)
+        per_step = (prediction.mean - target).pow(2).mean(-1)  # (T, B): (1/D) sum_d (s_d - s^_d)^2
     prediction_loss = (per_step * weights).sum() / count
     done_loss = torch.zeros((), device=target.device)
     if prediction.done_logit is not None and done is not None:
@@ -165,7 +179,7 @@ def build_model(settings: dict) -> MDNRNN:
     return MDNRNN(settings["z_dim"], settings["action_dim"], settings["hidden_dim"], settings["mixtures"],
                   settings["mixture_layout"], settings["model_type"], settings["predict_done"],
                   settings["memory_slots"], settings["memory_width"], settings["read_heads"],
-                  settings["sparse_k"], settings["model_output"])
+                  settings["sparse_k"], settings["model_output"], settings.get("done_pos_weight", 1.0))
 
 
 def load_model(path, device="cpu") -> tuple[MDNRNN, dict]:

@@ -9,6 +9,18 @@ from worldmodels.artefacts import atomic_write
 from worldmodels.logs import read_log
 
 
+def save_figure(figure, path: str | os.PathLike) -> Path:
+    """Lay out `figure`, write it to `path` as a PNG atomically, and close it."""
+    import matplotlib.pyplot as plt
+
+    figure.tight_layout()
+    path = Path(path)
+    with atomic_write(path) as temporary:
+        figure.savefig(temporary, format="png", dpi=100)
+    plt.close(figure)
+    return path
+
+
 def plot_log(log: str | os.PathLike, x: str, ys: list[str], path: str | os.PathLike, title: str = "",
              logy: bool = False) -> Path:
     """Plot columns `ys` of a log.csv against column `x`, one panel per column."""
@@ -30,9 +42,29 @@ def plot_log(log: str | os.PathLike, x: str, ys: list[str], path: str | os.PathL
         axis.grid(alpha=0.3)
     if title:
         figure.suptitle(title)
-    figure.tight_layout()
-    path = Path(path)
-    with atomic_write(path) as temporary:
-        figure.savefig(temporary, format="png", dpi=100)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
+
+
+def plot_bars(categories: list[str], series: dict[str, list[float | None]], path: str | os.PathLike,
+              title: str = "", ylabel: str = "") -> Path:
+    """A grouped bar chart of shares in [0, 1]: a group per category, a bar per series (in the legend);
+    a value None draws no bar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    width = 0.8 / len(series)
+    figure, axis = plt.subplots(figsize=(5 + 0.25 * len(categories) * len(series), 4))
+    for i, (label, values) in enumerate(series.items()):
+        shown = [(c + (i - (len(series) - 1) / 2) * width, v) for c, v in enumerate(values) if v is not None]
+        bars = axis.bar([x for x, _ in shown], [v for _, v in shown], width, label=label)
+        axis.bar_label(bars, labels=[f"{v:.0%}" for _, v in shown], fontsize=6, padding=1)
+    axis.set_xticks(range(len(categories)), categories, rotation=30, ha="right")
+    axis.set_ylim(0, 1.12)
+    axis.set_ylabel(ylabel)
+    axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    axis.grid(axis="y", alpha=0.3)
+    if title:
+        axis.set_title(title, fontsize=10)
+    return save_figure(figure, path)

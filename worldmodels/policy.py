@@ -8,6 +8,9 @@ Two action calculations (thesis 3.3.2):
    one per discrete action (Take Cover: left, nothing, right; 64 + 512 + 512 = 1,088 parameters,
    Table 4.6).
 
+Pommerman uses method 1 over its six actions with `tanh(W [s, h, c] + b)` (Table 4.12: 8,400
+parameters) and plays the action whose output is largest.
+
 A batch of controllers acts at once: `params` (B, n) holds one candidate per row, so a whole
 CMA-ES generation can act in one call (the batched dream, stage 4).
 """
@@ -61,13 +64,18 @@ def controller_features(shape: ControllerShape, z: torch.Tensor, state, frame: t
     return torch.cat([parts[name]() for name in shape.inputs], dim=-1)
 
 
-def controller_output(shape: ControllerShape, params: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-    """tanh(W x + b) for each row: `params` (B, n), `features` (B, F) -> (B, outputs) in (-1, 1)."""
+def controller_linear(shape: ControllerShape, params: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+    """W x + b for each row: `params` (B, n), `features` (B, F) -> (B, outputs)."""
     weights = params[:, :shape.outputs * shape.input_dim].view(-1, shape.outputs, shape.input_dim)
     out = torch.einsum("bof,bf->bo", weights, features)
     if shape.bias:
         out = out + params[:, shape.outputs * shape.input_dim:]
-    return torch.tanh(out)
+    return out
+
+
+def controller_output(shape: ControllerShape, params: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+    """tanh(W x + b) for each row: `params` (B, n), `features` (B, F) -> (B, outputs) in (-1, 1)."""
+    return torch.tanh(controller_linear(shape, params, features))
 
 
 def to_env_actions(shape: ControllerShape, out: torch.Tensor) -> torch.Tensor:
@@ -79,9 +87,15 @@ def to_env_actions(shape: ControllerShape, out: torch.Tensor) -> torch.Tensor:
         return torch.stack([out[:, 0], (out[:, 1] + 1) / 2, out[:, 2].clamp(min=0)], dim=1)
     if shape.game == "DoomTakeCover":  # a button is pressed when its output is positive
         return (out > 0).to(out.dtype)
+    if shape.game == "PommeTeamCompetition":  # one output per action (method 1): the largest one's index
+        return out.argmax(dim=1, keepdim=True).to(out.dtype)
     raise UserError(f"--game {shape.game}: no action mapping for weights_type {shape.weights_type}")
 
 
 def act(shape: ControllerShape, params: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
     """Actions (B, A) of a batch of controllers."""
+    if shape.game == "PommeTeamCompetition":
+        # The index of the largest tanh(W x + b) is that of the largest W x + b (tanh is increasing);
+        # taken before tanh, outputs that saturate to 1.0 in float32 do not tie (and favour action 0).
+        return to_env_actions(shape, controller_linear(shape, params, features))
     return to_env_actions(shape, controller_output(shape, params, features))

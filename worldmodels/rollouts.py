@@ -162,28 +162,40 @@ def collect_rollout(job: RolloutJob) -> RolloutResult:
                          time.perf_counter() - start, path.stat().st_size, reason)
 
 
+# The key of a rollout's observations: pixel `frames`, or Pommerman's flattened `states` (the thesis
+# calls both "frames", 4.3.1.2).
+OBSERVATION_KEYS = ("frames", "states")
+
+
 def frame_count(path: str | Path) -> int:
-    """T + 1 of a rollout file, read from the `frames` array's header without decompressing it all."""
+    """T + 1 of a rollout file, read from its observations' header without decompressing them."""
     import zipfile
 
     try:
-        with zipfile.ZipFile(path) as archive, archive.open("frames.npy") as file:
-            major, _ = np.lib.format.read_magic(file)
-            read_header = (np.lib.format.read_array_header_1_0 if major == 1
-                           else np.lib.format.read_array_header_2_0)
-            shape, _, _ = read_header(file)
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            key = next((k for k in OBSERVATION_KEYS if f"{k}.npy" in names), None)
+            if key is None:
+                raise KeyError(f"no {' or '.join(OBSERVATION_KEYS)} array")
+            with archive.open(f"{key}.npy") as file:
+                major, _ = np.lib.format.read_magic(file)
+                read_header = (np.lib.format.read_array_header_1_0 if major == 1
+                               else np.lib.format.read_array_header_2_0)
+                shape, _, _ = read_header(file)
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
         raise UserError(f"{path}: corrupt or unreadable rollout ({error})") from error
     return int(shape[0])
 
 
 def load_frames(path: str) -> np.ndarray:
-    """The `frames` of one rollout (a task for the worker processes that feed the Vision)."""
+    """The observations of one rollout, `frames` (T+1, H, W, 3) or Pommerman's `states` (T+1, 375)
+    (a task for the worker processes that feed the Vision)."""
     with np.load(path, allow_pickle=False) as data:
+        key = next((k for k in OBSERVATION_KEYS if k in data.files), OBSERVATION_KEYS[0])
         try:
-            return data["frames"]
+            return data[key]
         except (KeyError, ValueError, OSError) as error:
-            raise UserError(f"{path}: cannot read 'frames' ({error})") from error
+            raise UserError(f"{path}: cannot read {key!r} ({error})") from error
 
 
 # ------------------------------------------------------------------------------------ Pommerman
@@ -215,12 +227,22 @@ def play_pommerman_game(env, policies: list[RandomPolicy], env_seed: int) -> lis
              "seed": np.int64(env_seed)} for i in range(len(names))]
 
 
-def collect_game(job: RolloutJob) -> RolloutResult:
-    """Keep game `job.rollout_id`'s four rollouts (ids 4g..4g+3) if complete, else play the game."""
+def play_random_game(game_id: int, seed: int, max_episode_steps: int, repeat_probability: float,
+                     balance_no_actions: bool = False, force_actions: bool = False) -> list[dict[str, np.ndarray]]:
+    """Game `game_id` under `seed`, four agents acting with Algorithm 1, as four rollouts."""
     from envs import game_spec
     from envs.pommerman import PommeTeamCompetition
 
-    spec = game_spec(job.game)
+    spec = game_spec("PommeTeamCompetition")
+    env = PommeTeamCompetition(max_steps=max_episode_steps)
+    env_seed, rng = rollout_seeds(seed, game_id)
+    policies = [RandomPolicy(spec.action_low, spec.action_high, rng.spawn(1)[0], balance_no_actions,
+                             force_actions, repeat_probability) for _ in range(AGENTS_PER_GAME)]
+    return play_pommerman_game(env, policies, env_seed)
+
+
+def collect_game(job: RolloutJob) -> RolloutResult:
+    """Keep game `job.rollout_id`'s four rollouts (ids 4g..4g+3) if complete, else play the game."""
     folder = Path(job.path).parent
     paths = [rollout_path(folder, AGENTS_PER_GAME * job.rollout_id + i) for i in range(AGENTS_PER_GAME)]
     reason = ""
@@ -235,11 +257,8 @@ def collect_game(job: RolloutJob) -> RolloutResult:
         except UserError as error:
             reason = f"{error}; redoing game {job.rollout_id}"
     start = time.perf_counter()
-    env = PommeTeamCompetition(max_steps=job.max_episode_steps)
-    env_seed, rng = rollout_seeds(job.seed, job.rollout_id)
-    policies = [RandomPolicy(spec.action_low, spec.action_high, rng.spawn(1)[0], job.balance_no_actions,
-                             job.force_actions, job.repeat_probability) for _ in range(AGENTS_PER_GAME)]
-    rollouts = play_pommerman_game(env, policies, env_seed)
+    rollouts = play_random_game(job.rollout_id, job.seed, job.max_episode_steps, job.repeat_probability,
+                                job.balance_no_actions, job.force_actions)
     for i, (path, arrays) in enumerate(zip(paths, rollouts, strict=True)):
         save_npz(path, arrays, job.identity | {"rollout_id": AGENTS_PER_GAME * job.rollout_id + i,
                                                "game_id": job.rollout_id, "agent": i})

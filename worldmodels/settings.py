@@ -93,6 +93,9 @@ class VisionSettings(CommonSettings):
     epoch: int = setting(1, "training epochs over all frames (more epochs later continue the training)",
                          "Tables 4.1, 4.4", identity=False, minimum=1)
     batch_size: int = setting(100, "frames per mini-batch", "Tables 4.1, 4.4", minimum=1)
+    train_rollouts: int | None = setting(None, "train on the frames of the first N rollouts only (default: "
+                                         "all); every rollout is still encoded for the Model", "ours",
+                                         minimum=1)
     learning_rate: float = setting(1e-3, "Adam learning rate", "Tables 4.1, 4.4", minimum=0.0)
     kl_tolerance: float = setting(0.5, "KL floor per latent dimension ('free bits')",
                                   "Ha and Schmidhuber (2018)", minimum=0.0)

@@ -1,4 +1,5 @@
-"""Vision: the convolutional VAE of World Models (thesis 3.1.2; Ha and Schmidhuber 2018, A.1).
+"""Vision: the convolutional VAE of World Models (thesis 3.1.2; Ha and Schmidhuber 2018, A.1), and the
+Vision's files for every kind of Vision (Pommerman's dense VAE and AE: `worldmodels.dense_vision`).
 
 Encoder: four 4x4 convolutions with stride 2 and ReLU (32, 64, 128, 256 channels) take a 64x64x3
 frame to 2x2x256 = 1024 features, and two dense layers give the mean `mu` and log-variance
@@ -8,6 +9,11 @@ sigmoid last) back to 64x64x3.
 
 Loss: the squared error summed over pixels plus the KL divergence from N(0, I), the KL floored at
 `kl_tolerance * z_dim` ("free bits": below it the KL costs nothing, so the codes keep information).
+
+Every Vision has the same interface: `encode(x) -> (mu, logvar)`, `decode(z)`, `forward(x, generator)
+-> (reconstruction, mu, logvar)`, `variational`, `autocast_bf16` (whether bf16 autocast pays off), and
+`frames_to_tensor` / `tensor_to_frames` / `frames_to_images` between its input tensors and the
+rollouts' frames (uint8) and images of them.
 """
 
 from __future__ import annotations
@@ -24,8 +30,31 @@ from worldmodels.errors import UserError
 from worldmodels.rollouts import frame_count, load_frames
 
 
+def frames_to_tensor(frames, device: torch.device | str = "cpu") -> torch.Tensor:
+    """uint8 frames (B, 64, 64, 3) -> float (B, 3, 64, 64) in [0, 1], channels-last in memory."""
+    x = torch.as_tensor(frames, device=device).permute(0, 3, 1, 2).float().div_(255.0)
+    return x.contiguous(memory_format=torch.channels_last)
+
+
+def tensor_to_frames(x: torch.Tensor):
+    """float (B, 3, 64, 64) in [0, 1] -> uint8 frames (B, 64, 64, 3) as a NumPy array."""
+    return (x.detach().float().clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+
+
+def reparameterize(mu: torch.Tensor, logvar: torch.Tensor, generator: torch.Generator | None = None):
+    """z = mu + sigma * eps, eps ~ N(0, I)."""
+    eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+    return mu + torch.exp(0.5 * logvar) * eps
+
+
 class ConvVAE(nn.Module):
     """The World Models ConvVAE; 4,348,547 parameters for z_dim 32, 4,446,915 for 64."""
+
+    variational = True
+    autocast_bf16 = True  # bf16 autocast trains it ~2.5x faster on CPUs with bf16 units (docs/stages.md)
+    frames_to_tensor = staticmethod(frames_to_tensor)
+    tensor_to_frames = staticmethod(tensor_to_frames)
+    frames_to_images = staticmethod(lambda frames: frames)  # the frames are images already
 
     def __init__(self, z_dim: int = 32):
         super().__init__()
@@ -63,41 +92,27 @@ class ConvVAE(nn.Module):
         out = (h @ weight.flatten(1)).view(-1, 128, 5, 5) + self.deconv1.bias.view(1, 128, 1, 1)
         return self.decoder(out)
 
-    @staticmethod
-    def reparameterize(mu: torch.Tensor, logvar: torch.Tensor, generator: torch.Generator | None = None):
-        """z = mu + sigma * eps, eps ~ N(0, I)."""
-        eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
-        return mu + torch.exp(0.5 * logvar) * eps
-
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None):
         """`x` (B, 3, 64, 64) -> reconstruction (B, 3, 64, 64), `mu`, `logvar` (B, z)."""
         mu, logvar = self.encode(x)
-        return self.decode(self.reparameterize(mu, logvar, generator)), mu, logvar
+        return self.decode(reparameterize(mu, logvar, generator)), mu, logvar
 
 
 def vae_loss(x: torch.Tensor, reconstruction: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
-             kl_tolerance: float = 0.5) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+             kl_tolerance: float = 0.5, variational: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """World Models' VAE loss; returns (loss, reconstruction loss, KL), each a batch mean.
 
-    reconstruction = sum over pixels of (x - x')^2;
-    KL = -1/2 sum_j (1 + logvar_j - mu_j^2 - exp(logvar_j)), floored at kl_tolerance * z_dim.
+    reconstruction = sum over the values of a frame (pixels or state values) of (x - x')^2;
+    KL = -1/2 sum_j (1 + logvar_j - mu_j^2 - exp(logvar_j)), floored at kl_tolerance * z_dim;
+    an autoencoder (`variational=False`) has the reconstruction term alone (its KL is 0).
     """
     z_dim = mu.shape[-1]
     r_loss = (x.float() - reconstruction.float()).pow(2).flatten(1).sum(1).mean()
+    if not variational:
+        return r_loss, r_loss, torch.zeros_like(r_loss)
     kl = -0.5 * (1 + logvar.float() - mu.float().pow(2) - logvar.float().exp()).sum(1)
     kl_loss = torch.clamp(kl, min=kl_tolerance * z_dim).mean()
     return r_loss + kl_loss, r_loss, kl_loss
-
-
-def frames_to_tensor(frames, device: torch.device | str = "cpu") -> torch.Tensor:
-    """uint8 frames (B, 64, 64, 3) -> float (B, 3, 64, 64) in [0, 1], channels-last in memory."""
-    x = torch.as_tensor(frames, device=device).permute(0, 3, 1, 2).float().div_(255.0)
-    return x.contiguous(memory_format=torch.channels_last)
-
-
-def tensor_to_frames(x: torch.Tensor):
-    """float (B, 3, 64, 64) in [0, 1] -> uint8 frames (B, 64, 64, 3) as a NumPy array."""
-    return (x.detach().float().clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
 
 
 def parameter_count(module: nn.Module) -> int:
@@ -109,19 +124,24 @@ def parameter_count(module: nn.Module) -> int:
 VISION_FILE = "vision.npz"
 
 
-def build_vision(settings: dict) -> ConvVAE:
-    """The Vision that `settings` (a VisionSettings as a dict) describe."""
-    if settings["vision_type"] != "cvae":
-        raise UserError(f"--vision_type {settings['vision_type']}: the dense VAE and AE of Pommerman "
-                        "(Tables 4.8, 4.9) come with the Pommerman rollouts")
-    return ConvVAE(settings["z_dim"])
+def build_vision(settings: dict) -> nn.Module:
+    """The Vision that `settings` (a VisionSettings as a dict) describe: the ConvVAE (`cvae`), or the
+    dense VAE (`vae`, Table 4.8) or AE (`ae`, Table 4.9) of Pommerman's state frames."""
+    if settings["vision_type"] == "cvae":
+        return ConvVAE(settings["z_dim"])
+    from worldmodels.dense_vision import DenseVision
+
+    hidden = tuple(settings["hidden_dims"])
+    if not hidden or min(hidden) < 1:
+        raise UserError(f"--hidden_dims {','.join(map(str, hidden))}: expected one or more sizes >= 1")
+    return DenseVision(settings["z_dim"], hidden, variational=settings["vision_type"] == "vae")
 
 
-def save_vision(path, vae: ConvVAE, settings: dict) -> None:
+def save_vision(path, vae: nn.Module, settings: dict) -> None:
     save_npz(path, module_arrays(vae), settings)
 
 
-def load_vision(path, device: torch.device | str = "cpu") -> tuple[ConvVAE, dict]:
+def load_vision(path, device: torch.device | str = "cpu") -> tuple[nn.Module, dict]:
     """Rebuild the Vision from its file alone: (model in eval mode, the settings that made it)."""
     data = load_npz(path)
     settings = data["settings"]
@@ -137,18 +157,18 @@ def latent_schema(z_dim: int) -> dict[str, Field]:
 
 
 @torch.no_grad()
-def encode_frames(vae: ConvVAE, frames: np.ndarray, batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """uint8 frames (N, 64, 64, 3) -> `mu`, `logvar` (N, z) float32."""
+def encode_frames(vae: nn.Module, frames: np.ndarray, batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 frames (N, 64, 64, 3) or states (N, 375) -> `mu`, `logvar` (N, z) float32."""
     device = next(vae.parameters()).device
     mus, logvars = [], []
     for start in range(0, len(frames), batch_size):
-        mu, logvar = vae.encode(frames_to_tensor(frames[start:start + batch_size], device))
+        mu, logvar = vae.encode(vae.frames_to_tensor(frames[start:start + batch_size], device))
         mus.append(mu.float().cpu().numpy())
         logvars.append(logvar.float().cpu().numpy())
     return np.concatenate(mus), np.concatenate(logvars)
 
 
-_VISIONS: dict[str, ConvVAE] = {}
+_VISIONS: dict[str, nn.Module] = {}
 
 
 def encode_rollout(job: tuple[str, str, str, dict]) -> str:
