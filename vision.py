@@ -153,8 +153,9 @@ def train(settings: VisionSettings, folder: Path, paths: list[Path], device: tor
 
 
 def encode_latents(settings: VisionSettings, folder: Path, paths: list[Path]) -> None:
-    """Encode every frame of every rollout to mu and logvar, in parallel (thesis 3.1.2)."""
-    same = identity(settings)
+    """Encode every frame of every rollout to mu and logvar, in parallel (thesis 3.1.2); a latent file
+    of the same settings is kept only if the Vision has not trained on since (its epochs are recorded)."""
+    same = identity(settings) | {"epoch": trained_epochs(folder / VISION_FILE)}
     jobs = [(str(folder / VISION_FILE), str(p), str(folder / "latents" / p.name), same) for p in paths]
     counts = {"kept": 0, "encoded": 0}
     with make_executor(settings.cores, len(jobs)) as executor:

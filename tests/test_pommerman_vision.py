@@ -235,3 +235,18 @@ def test_the_reconstruction_test_refuses_a_pixel_vision_and_bad_flags(tmp_path):
         state_reconstruction.main([*SMOKE, "--games", "0"])
     with pytest.raises(UserError, match=r"vision\.npz: file not found"):
         state_reconstruction.main([*SMOKE, "--data_dir", str(tmp_path)])
+
+
+def test_latents_are_encoded_again_when_the_vision_trains_on(rollouts, tmp_path):
+    data_dir = tmp_path / "data"
+    shutil.copytree(rollouts, data_dir)
+    folder = vision.main([*SMOKE, "--data_dir", str(data_dir), "--epoch", "1"])
+    first = load_npz(folder / "latents" / "rollout_000000.npz")
+    vision.main([*SMOKE, "--data_dir", str(data_dir), "--epoch", "2"])  # a larger --epoch continues the training
+    latents = load_npz(folder / "latents" / "rollout_000000.npz")
+    assert first["settings"]["epoch"] == 1 and latents["settings"]["epoch"] == 2
+    vae, _ = load_vision(folder / "vision.npz")
+    states = load_npz(data_dir / "PommeTeamCompetition" / EXPERIMENT / "random_rollouts" / "rollout_000000.npz")
+    with torch.no_grad():
+        mu, _ = vae.encode(vae.frames_to_tensor(states["states"]))
+    assert np.allclose(latents["mu"], mu.numpy(), atol=1e-6) and not np.allclose(first["mu"], latents["mu"])

@@ -168,7 +168,7 @@ def encode_frames(vae: nn.Module, frames: np.ndarray, batch_size: int = 256) -> 
     return np.concatenate(mus), np.concatenate(logvars)
 
 
-_VISIONS: dict[str, nn.Module] = {}
+_VISIONS: dict[tuple[str, int], nn.Module] = {}  # per process: the Vision of a file, by path and modification time
 
 
 def encode_rollout(job: tuple[str, str, str, dict]) -> str:
@@ -182,9 +182,11 @@ def encode_rollout(job: tuple[str, str, str, dict]) -> str:
                 return "kept"
         except UserError:
             pass
-    if vision_path not in _VISIONS:
+    key = (vision_path, Path(vision_path).stat().st_mtime_ns if Path(vision_path).exists() else 0)
+    if key not in _VISIONS:  # a Vision trained on since is a new file
         torch.set_num_threads(1)
-        _VISIONS[vision_path] = load_vision(vision_path)[0]
-    mu, logvar = encode_frames(_VISIONS[vision_path], load_frames(rollout))
+        _VISIONS.clear()
+        _VISIONS[key] = load_vision(vision_path)[0]
+    mu, logvar = encode_frames(_VISIONS[key], load_frames(rollout))
     save_npz(latent, {"mu": mu, "logvar": logvar}, identity)
     return "encoded"
