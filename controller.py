@@ -100,21 +100,6 @@ def evaluate_mean(settings, executor, shape, paths, mean, generation) -> tuple[f
     return float(rewards.mean()), float(rewards.std())
 
 
-def run_dream_check(settings, model, starts, folder) -> None:
-    """Fixed policies in the dream and the real game, before any generation (worldmodels/dream_check.py)."""
-    episodes = settings.dream_check
-    with make_executor(settings.cores, len(dream_check.policy_names(settings.game)) * episodes) as executor:
-        rows = dream_check.check(model, settings.game, starts, executor, episodes, settings.dream_max_len,
-                                 settings.temperature, settings.done_threshold, settings.initial_z_noise,
-                                 settings.seed, settings.max_episode_steps)
-    dream_check.write_csv(folder / dream_check.CSV, rows)
-    print(f"dream check ({episodes} episodes per policy, {folder / dream_check.CSV}):")
-    print(dream_check.format_rows(rows))
-    warning = dream_check.verdict(rows)
-    if warning:
-        print(f"warning: {warning}")
-
-
 def latest_snapshot(folder: Path) -> Path | None:
     snapshots = sorted(p for p in folder.glob("snapshot_*.npz") if SNAPSHOT.search(p.name))
     return snapshots[-1] if snapshots else None
@@ -196,7 +181,8 @@ def main(argv: list[str] | None = None) -> Path:
     starts = first_latents(settings, model_settings["z_dim"]) if settings.in_dream else None
 
     if settings.in_dream and settings.dream_check and not (folder / dream_check.CSV).exists():
-        run_dream_check(settings, model, starts, folder)
+        # Fixed policies dreamed and played for real, before any generation (thesis 5.2.2).
+        dream_check.write_csv(folder / dream_check.CSV, dream_check.run(settings, model, starts))
 
     # 2. CMA-ES from x0 ~ N(0, I) (thesis 3.1.4), or the latest snapshot.
     snapshot = Path(settings.resume_from) if settings.resume_from else latest_snapshot(folder)

@@ -52,23 +52,27 @@ def policy_actions(game: str, policy: str, steps: int, rng: np.random.Generator)
     return actions
 
 
+_ENVS: dict[tuple, object] = {}
+
+
 def real_survival(job: tuple[str, str, int, int | None]) -> int:
     """Task: steps survived by an open-loop policy in the real game, `job` = (game, policy, seed, cap)."""
     from envs import make_env
+    from worldmodels.executors import at_exit
 
     game, policy, seed, cap = job
     steps = cap or game_spec(game).max_episode_steps
     actions = policy_actions(game, policy, steps, np.random.default_rng(seed))
-    env = make_env(game, 64, cap)
-    try:
-        env.reset(seed=seed)
-        for t, action in enumerate(actions, start=1):
-            _, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                return t
-        return steps
-    finally:
-        env.close()
+    if (game, cap) not in _ENVS:  # one engine per worker process: starting ViZDoom costs more than an episode
+        _ENVS[game, cap] = make_env(game, 64, cap)
+        at_exit(_ENVS[game, cap].close)
+    env = _ENVS[game, cap]
+    env.reset(seed=seed)
+    for t, action in enumerate(actions, start=1):
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            return t
+    return steps
 
 
 @torch.no_grad()
@@ -150,11 +154,26 @@ def write_csv(path, rows: list[CheckRow]) -> None:
         temporary.write_text(text)
 
 
+def run(settings, model, starts: np.ndarray) -> list[CheckRow]:
+    """The check with a controller's settings (`--dream_check` episodes per policy), printed with its
+    verdict."""
+    from worldmodels.executors import make_executor
+
+    episodes = settings.dream_check
+    with make_executor(settings.cores, len(policy_names(settings.game)) * episodes) as executor:
+        rows = check(model, settings.game, starts, executor, episodes, settings.dream_max_len, settings.temperature,
+                     settings.done_threshold, settings.initial_z_noise, settings.seed, settings.max_episode_steps)
+    print(f"dream check ({episodes} episodes per policy):")
+    print(format_rows(rows))
+    warning = verdict(rows)
+    print(f"warning: {warning}" if warning else "the dream ranks and scales these policies like the real game")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> list[CheckRow]:
     """`python -m worldmodels.dream_check --tag TAG [controller flags, --dream_check N episodes]`."""
 
     from worldmodels.errors import UserError
-    from worldmodels.executors import make_executor
     from worldmodels.layout import stage_dir
     from worldmodels.mdnrnn import MODEL_FILE, load_model
     from worldmodels.settings import resolve
@@ -170,15 +189,7 @@ def main(argv: list[str] | None = None) -> list[CheckRow]:
         raise UserError(f"{path}: the dream check needs a Model trained with --predict_done")
     from worldmodels.dream import first_latents
 
-    starts = first_latents(settings, model_settings["z_dim"])
-    with make_executor(settings.cores, len(policy_names(settings.game)) * settings.dream_check) as executor:
-        rows = check(model, settings.game, starts, executor, settings.dream_check, settings.dream_max_len,
-                     settings.temperature, settings.done_threshold, settings.initial_z_noise, settings.seed,
-                     settings.max_episode_steps)
-    print(format_rows(rows))
-    warning = verdict(rows)
-    print(f"warning: {warning}" if warning else "the dream ranks and scales these policies like the real game")
-    return rows
+    return run(settings, model, first_latents(settings, model_settings["z_dim"]))
 
 
 if __name__ == "__main__":
