@@ -123,13 +123,36 @@ def tensors(batch, device):
     return tuple(torch.as_tensor(x, device=device) for x in (batch.z, batch.actions, batch.done, batch.mask))
 
 
+def epoch_batches(lengths: np.ndarray, batch_size: int, pool: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """The rollout indices of each mini-batch of one epoch: a shuffled order cut into batches, or with
+    `pool` > 0 each run of `pool * batch_size` shuffled rollouts sorted by length, cut into batches and
+    the batches shuffled (every rollout once either way; batches of similar lengths pad less).
+
+    Args:
+      lengths: `[E]` steps of each rollout.
+    Returns:
+      batches of at most `batch_size` indices into `lengths`.
+    """
+    order = rng.permutation(len(lengths))
+    if pool == 0:
+        return [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
+    batches = []
+    for start in range(0, len(order), pool * batch_size):
+        run = order[start:start + pool * batch_size]
+        run = run[np.argsort(lengths[run], kind="stable")]
+        batches += [run[i:i + batch_size] for i in range(0, len(run), batch_size)]
+    return [batches[i] for i in rng.permutation(len(batches))]
+
+
 def train_epoch(model, optimizer, episodes, settings: ModelSettings, epoch: int, device, bar) -> dict:
     """One epoch of teacher forcing with truncated backprop (thesis 3.1.3)."""
-    order = seeding.generator(settings.seed, seeding.MODEL, 0, epoch).permutation(len(episodes))
+    lengths = np.array([len(e.actions) for e in episodes])
+    batches = epoch_batches(lengths, settings.batch_size, settings.length_pool,
+                            seeding.generator(settings.seed, seeding.MODEL, 0, epoch))
     rng = seeding.generator(settings.seed, seeding.MODEL, 1, epoch)  # z ~ N(mu, sigma), anew each epoch
     sums, steps = np.zeros(3), 0
-    for start in range(0, len(order), settings.batch_size):
-        batch = episode_batch([episodes[i] for i in order[start:start + settings.batch_size]], rng)
+    for number, indices in enumerate(batches):
+        batch = episode_batch([episodes[i] for i in indices], rng)
         z, a, done, mask = tensors(batch, device)
         state = None
         for t0 in range(0, a.shape[0], settings.sequence_length):
@@ -138,7 +161,7 @@ def train_epoch(model, optimizer, episodes, settings: ModelSettings, epoch: int,
             loss, nll, done_loss = model_loss(prediction, z[t0 + 1:t1 + 1], done[t0:t1], mask[t0:t1],
                                               settings.done_pos_weight)
             if not math.isfinite(loss.item()):
-                raise UserError(f"NaN loss at epoch {epoch + 1}, batch {start // settings.batch_size + 1}; "
+                raise UserError(f"NaN loss at epoch {epoch + 1}, batch {number + 1}; "
                                 "the last good snapshot is kept (try a lower --learning_rate or --gradient_clip)")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -162,6 +185,7 @@ def evaluate(model, episodes, settings: ModelSettings, device) -> dict:
         return {f"val_{name}": float("nan"), "val_done_accuracy": float("nan"), "val_parts_accuracy": float("nan")}
     model.eval()
     sums, steps, correct, parts = 0.0, 0, 0, 0.0
+    episodes = sorted(episodes, key=lambda e: len(e.actions))  # less padding; the sums are the same
     for start in range(0, len(episodes), settings.batch_size):
         z, a, done, mask = tensors(episode_batch(episodes[start:start + settings.batch_size], None), device)
         prediction, _ = model(z[:-1], a)

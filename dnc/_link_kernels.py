@@ -24,18 +24,19 @@ def _link_forward(prev_link, w, p, wr, link, fwd, bwd):  # pragma: no cover - co
     """`link[b] = ((1 - w_i - w_j) prev_link + w_i p_j) (1 - I)`, `fwd = wr L^T`, `bwd = wr L`.
 
     Shapes: prev_link, link `[B, N, N]`; w, p `[B, N]`; wr, fwd, bwd `[B, R, N]` (outputs zeroed
-    here).
+    here). `link` may be `prev_link` itself: each row is built in a scratch row and stored last
+    (writing straight into an aliased row would defeat the vectoriser's overlap check).
     """
     B, N, _ = prev_link.shape
     R = wr.shape[1]
     for b in prange(B):
+        row = np.empty(N, dtype=link.dtype)
         for r in range(R):
             for j in range(N):
                 bwd[b, r, j] = 0.0
         for i in range(N):
             wi = w[b, i]
             one_minus_wi = 1.0 - wi
-            row = link[b, i]
             prow = prev_link[b, i]
             for j in range(N):
                 row[j] = (one_minus_wi - w[b, j]) * prow[j] + wi * p[b, j]
@@ -47,6 +48,9 @@ def _link_forward(prev_link, w, p, wr, link, fwd, bwd):  # pragma: no cover - co
                     acc += row[j] * wr[b, r, j]
                     bwd[b, r, j] += row[j] * wri
                 fwd[b, r, i] = acc
+            out = link[b, i]
+            for j in range(N):
+                out[j] = row[j]
 
 
 def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad_bwd,
@@ -107,17 +111,21 @@ def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad
 
 
 def _erase_write_forward(memory, w, erase, vector, out):  # pragma: no cover - compiled
-    """`out = memory (1 - w e^T) + w v^T`. Shapes: memory, out `[B, N, W]`; w `[B, N]`; e, v `[B, W]`."""
+    """`out = memory (1 - w e^T) + w v^T`. Shapes: memory, out `[B, N, W]`; w `[B, N]`; e, v `[B, W]`.
+    `out` may be `memory` itself (through a scratch row, as in `_link_forward`)."""
     B, N, W = memory.shape
     for b in prange(B):
+        row = np.empty(W, dtype=out.dtype)
         e = erase[b]
         v = vector[b]
         for i in range(N):
             wi = w[b, i]
             m = memory[b, i]
+            for k in range(W):
+                row[k] = m[k] + wi * (v[k] - e[k] * m[k])
             o = out[b, i]
             for k in range(W):
-                o[k] = m[k] + wi * (v[k] - e[k] * m[k])
+                o[k] = row[k]
 
 
 def _erase_write_backward(memory, w, erase, vector, grad, grad_memory, grad_w, grad_e, grad_v):  # pragma: no cover

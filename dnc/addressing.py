@@ -218,6 +218,17 @@ def fused_erase_and_write(memory, write_weights, erase, write_vector):
     return EraseAndWrite.apply(memory, write_weights, erase, write_vector)
 
 
+@torch.no_grad()
+def erase_and_write_(memory, write_weights, erase, write_vector):
+    """`erase_and_write` overwriting `memory` (`M_{t-1}` becomes `M_t`), for steps without autograd."""
+    if _use_kernels(memory) and memory.is_contiguous():
+        args = [t.contiguous() for t in (write_weights, erase, write_vector)]
+        _run("erase_write_forward", memory.numpy(), *(t.numpy() for t in args), memory.numpy())
+        return memory
+    w, e, v = write_weights.unsqueeze(-1), erase.unsqueeze(1), write_vector.unsqueeze(1)
+    return memory.addcmul_(w, v - e * memory)
+
+
 def _use_kernels(t):
     from .link import _use_kernels
 

@@ -226,8 +226,11 @@ class DNC(nn.Module):
         )
 
     # -- one step -------------------------------------------------------------------------------
-    def _step(self, x: torch.Tensor, s: DNCState) -> tuple[torch.Tensor, DNCState]:
+    def _step(self, x: torch.Tensor, s: DNCState, in_place: bool = False) -> tuple[torch.Tensor, DNCState]:
         B = x.shape[0]
+        if in_place and torch.is_grad_enabled():
+            raise ValueError("DNC: in_place=True overwrites the state, which autograd needs; "
+                             "use it under torch.no_grad()")
         # 1. controller sees the previous read vectors
         h, c = self.controller(torch.cat([x, s.r.reshape(B, -1)], dim=-1), (s.h, s.c))
         # 2. interface
@@ -243,7 +246,8 @@ class DNC(nn.Module):
         c_w = A.content_weighting(s.memory, io["write_key"], io["write_strength"], self.fused).squeeze(1)
         ww = A.write_weighting(alloc, c_w, io["allocation_gate"], io["write_gate"])
         # 8. erase and write
-        erase_and_write = A.fused_erase_and_write if self.fused else A.erase_and_write
+        erase_and_write = A.erase_and_write_ if in_place else A.fused_erase_and_write if self.fused \
+            else A.erase_and_write
         memory = erase_and_write(s.memory, ww, io["erase"], io["write_vector"])
         # 9, 11. link (with the previous precedence) and directional weightings
         if self.sparse_k:
@@ -252,7 +256,9 @@ class DNC(nn.Module):
             fwd, bwd = Lk.sparse_directional_weights(link, link_index, s.read_weights, self.fused)
         else:
             link_index = s.link_index
-            if self.fused:
+            if in_place:
+                link, fwd, bwd = Lk.dense_link_(s.link, ww, s.precedence, s.read_weights)
+            elif self.fused:
                 link, fwd, bwd = Lk.dense_link(s.link, ww, s.precedence, s.read_weights)
             else:
                 link = Lk.link_update(s.link, ww, s.precedence)
@@ -268,17 +274,22 @@ class DNC(nn.Module):
         y = self.output(torch.cat([h, r.reshape(B, -1)], dim=-1))
         return y, DNCState(h, c, r, memory, u, prec, ww, wr, link, link_index)
 
-    def step(self, x: torch.Tensor, state: DNCState | None = None) -> tuple[torch.Tensor, DNCState]:
+    def step(self, x: torch.Tensor, state: DNCState | None = None,
+             in_place: bool = False) -> tuple[torch.Tensor, DNCState]:
         """One step: `x [B, X] -> y [B, Y]`; the same computation as one step of `forward`."""
         if state is None:
             state = self.initial_state(x.shape[0], device=x.device, dtype=x.dtype)
-        return self._step(x, state)
+        return self._step(x, state, in_place)
 
-    def forward(self, x: torch.Tensor, state: DNCState | None = None) -> tuple[torch.Tensor, DNCState]:
+    def forward(self, x: torch.Tensor, state: DNCState | None = None,
+                in_place: bool = False) -> tuple[torch.Tensor, DNCState]:
         """Run a sequence: `x [T, B, X] -> (y [T, B, Y], state after the last step)`.
 
         `state=None` starts from the zero state with `memory_slots` slots; pass
-        `initial_state(B, memory_slots=N2)` to run on a larger (or smaller) memory.
+        `initial_state(B, memory_slots=N2)` to run on a larger (or smaller) memory. `in_place=True`
+        (under `torch.no_grad()`) writes the new memory and the dense link into the passed state's
+        tensors instead of fresh ones, so the state passed in must not be used again; the values
+        are the same.
         """
         if x.dim() != 3 or x.shape[-1] != self.input_size:
             raise ValueError(f"DNC input must be [T, B, {self.input_size}], got {tuple(x.shape)}")
@@ -286,6 +297,6 @@ class DNC(nn.Module):
             state = self.initial_state(x.shape[1], device=x.device, dtype=x.dtype)
         ys = []
         for x_t in x.unbind(0):
-            y, state = self._step(x_t, state)
+            y, state = self._step(x_t, state, in_place)
             ys.append(y)
         return torch.stack(ys, 0), state

@@ -189,6 +189,26 @@ def dense_link(prev_link, write_weights, prev_precedence, prev_read_weights):
     return DenseLink.apply(prev_link, write_weights, prev_precedence, prev_read_weights)
 
 
+@torch.no_grad()
+def dense_link_(link, write_weights, prev_precedence, prev_read_weights):
+    """`dense_link` overwriting `link` (`L_{t-1}` becomes `L_t`), for steps without autograd.
+
+    A fresh `[B, N, N]` each step costs more than its arithmetic when `B N^2` is large (the
+    dreams' batches): the pages of a big block are mapped and zeroed anew on every allocation.
+    Returns `(link, f_t, b_t)`.
+    """
+    if _use_kernels(link) and link.is_contiguous():
+        args = [t.contiguous() for t in (write_weights, prev_precedence, prev_read_weights)]
+        forward, backward = torch.empty_like(args[2]), torch.empty_like(args[2])
+        _run("link_forward", link.numpy(), *(t.numpy() for t in args), link.numpy(), forward.numpy(),
+             backward.numpy())
+        return link, forward, backward
+    w = write_weights
+    link.mul_((1.0 - w).unsqueeze(2) - w.unsqueeze(1)).addcmul_(w.unsqueeze(2), prev_precedence.unsqueeze(1))
+    link.diagonal(dim1=1, dim2=2).zero_()
+    return link, *directional_weights(link, prev_read_weights)
+
+
 # ---------------------------------------------------------------------------------------------
 # Sparse
 # ---------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ import random_rollouts
 import test as test_stage
 import vision
 from tests.conftest import assert_same_arrays, interrupted_then_resumed
+from worldmodels import dream as dream_module
 from worldmodels.artefacts import load_npz
 from worldmodels.dream import dream_returns
 from worldmodels.errors import UserError
@@ -67,8 +68,10 @@ def test_unknown_inputs_and_a_bad_weights_type_are_errors():
         controller_shape("CarRacing", 2, None, 2, 3, 3)
 
 
+@pytest.mark.parametrize("compact_share", [0.0, 0.5, 1.0])  # remove finished episodes at once, later, never
 @pytest.mark.parametrize("model_type", ["lstm", "dnc"])
-def test_the_batched_dream_equals_episodes_dreamed_one_at_a_time(model_type):
+def test_the_batched_dream_equals_episodes_dreamed_one_at_a_time(model_type, compact_share, monkeypatch):
+    monkeypatch.setattr(dream_module, "COMPACT_SHARE", compact_share)
     torch.manual_seed(0)
     model = MDNRNN(4, 2, 8, 3, model_type=model_type, predict_done=True, memory_slots=5, memory_width=3,
                    read_heads=2).eval()

@@ -299,6 +299,34 @@ def test_copy_task_learns():
     assert result["final_loss"] < 0.5 * result["initial_loss"], result
 
 
+@pytest.mark.parametrize("kernels", [True, False])
+@pytest.mark.parametrize("kw", all_variants())
+def test_in_place_steps_give_the_same_values_and_reuse_the_buffers(kw, kernels, monkeypatch):
+    if not kernels:
+        monkeypatch.setattr(Lk, "_kernels", None)
+    model = make(**kw)
+    x = inputs(5, 3)
+    with torch.no_grad():
+        y_ref, s_ref = model(x)
+        state = model.initial_state(3, dtype=torch.float64)
+        memory, link = state.memory.data_ptr(), state.link.data_ptr()
+        ys = []
+        for t in range(5):
+            y, state = model.step(x[t], state, in_place=True)
+            ys.append(y)
+    torch.testing.assert_close(torch.stack(ys), y_ref, rtol=0, atol=1e-12)
+    for a, b in zip(state, s_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    assert state.memory.data_ptr() == memory
+    assert (state.link.data_ptr() == link) == (not model.sparse_k)  # the sparse link is rebuilt each step
+
+
+def test_in_place_steps_refuse_autograd():
+    model = make()
+    with pytest.raises(ValueError, match="no_grad"):
+        model.step(inputs(1, 2)[0], None, in_place=True)
+
+
 @pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])
 def test_fused_without_kernels_equals_with_kernels(kw, monkeypatch):
     """The torch code that CUDA runs gives the CPU kernels' values and gradients."""

@@ -77,6 +77,27 @@ def test_the_loss_ignores_padding_and_weights_deaths():
     assert done_loss.item() == pytest.approx(expected.item(), rel=1e-6)
 
 
+@pytest.mark.parametrize("pool", [0, 1, 4])
+def test_epoch_batches_hold_every_rollout_once(pool):
+    lengths = np.random.default_rng(0).integers(50, 900, size=203)
+    batches = model_stage.epoch_batches(lengths, 16, pool, np.random.default_rng(1))
+    assert sorted(np.concatenate(batches).tolist()) == list(range(203))
+    assert all(1 <= len(b) <= 16 for b in batches)
+    again = model_stage.epoch_batches(lengths, 16, pool, np.random.default_rng(1))
+    assert all(np.array_equal(a, b) for a, b in zip(batches, again, strict=True))
+
+
+def test_pooled_batches_pad_less_and_plain_ones_are_the_old_shuffle():
+    lengths = np.random.default_rng(0).integers(50, 900, size=400)
+    padded = {pool: sum(lengths[b].max() * len(b) for b in model_stage.epoch_batches(
+        lengths, 16, pool, np.random.default_rng(3))) / lengths.sum() for pool in (0, 8)}
+    assert padded[0] > 1.5 and padded[8] < 1.2
+    plain = model_stage.epoch_batches(lengths, 16, 0, np.random.default_rng(3))
+    assert np.array_equal(np.concatenate(plain), np.random.default_rng(3).permutation(400))
+    pooled = model_stage.epoch_batches(lengths, 16, 8, np.random.default_rng(3))
+    assert all(np.all(np.diff(lengths[b]) >= 0) for b in pooled)  # sorted inside each batch
+
+
 @pytest.fixture(scope="module")
 def latents(tmp_path_factory):
     """Smoke rollouts and a smoke Vision with its latents."""
@@ -101,8 +122,9 @@ def test_model_trains_end_to_end_on_the_smoke_tag(latents, tmp_path, model_type)
     assert len(rows) == 3 and rows[0].startswith("epoch,loss,nll")
 
 
-def test_an_interrupted_run_resumes_to_the_same_weights(latents, tmp_path, monkeypatch):
-    argv = [*SMOKE, "--epoch", "3"]
+@pytest.mark.parametrize("pool", [0, 2])
+def test_an_interrupted_run_resumes_to_the_same_weights(latents, tmp_path, monkeypatch, pool):
+    argv = [*SMOKE, "--epoch", "3", "--length_pool", str(pool)]
     whole = model_stage.main([*argv, "--data_dir", str(fresh(latents, tmp_path, "whole"))])
     broken_dir = fresh(latents, tmp_path, "broken")
     resumed = interrupted_then_resumed(monkeypatch, model_stage, "evaluate", 2,  # in the second epoch

@@ -67,7 +67,7 @@ def dream(model, z0: np.ndarray, actions: np.ndarray, temperature: float, rng: n
     running = np.ones(B, bool)
     for t in range(T):
         prediction, state = model.step(torch.as_tensor(z[t], device=device),
-                                       torch.as_tensor(actions[t], device=device), state)
+                                       torch.as_tensor(actions[t], device=device), state, in_place=True)
         mixture = prediction.mixture
         shared = mixture.logpi.shape[-2] == 1
         uniforms, normals = draw(rng, B, z0.shape[1], shared)
@@ -86,6 +86,11 @@ def select_rows(state, rows: torch.Tensor):
     return type(state)(*(t[rows] for t in state))
 
 
+COMPACT_SHARE = 1 / 8
+"""Finished episodes stay in the batch (masked) until they are this share of it: removing them copies
+the whole state, which for a DNC costs about what a step does."""
+
+
 @torch.no_grad()
 def dream_returns(model, shape, params: np.ndarray, z0: np.ndarray, max_steps: int, temperature: float,
                   done_threshold: float, rngs: list[np.random.Generator],
@@ -95,38 +100,41 @@ def dream_returns(model, shape, params: np.ndarray, z0: np.ndarray, max_steps: i
     Episode b is played by the controller `params[b]` (B, n) from the latent `z0[b]` (B, z) and draws
     its samples from its own generator `rngs[b]`, so its return is the same whether it is dreamed
     alone or in a batch. It earns 1 per step survived and ends when the done head exceeds
-    `done_threshold` or after `max_steps`. Finished episodes leave the batch, so a generation costs
-    what its living episodes cost. With `record`, also returns the latents (T+1, z) of episode 0.
+    `done_threshold` or after `max_steps`. Finished episodes leave the batch (a few at a time, see
+    `COMPACT_SHARE`), so a generation costs about what its living episodes cost. With `record`, also
+    returns the latents (T+1, z) of episode 0.
     """
     from worldmodels.policy import act, controller_features
 
     device = next(model.parameters()).device
     B, z_dim = len(params), z0.shape[1]
     returns = np.zeros(B, np.float32)
-    alive = np.arange(B)
+    episode = np.arange(B)  # the episode in each row of the batch
+    live = np.ones(B, bool)  # whether that episode still runs (finished ones wait to be removed)
     weights = torch.as_tensor(params, dtype=torch.float32, device=device)
     z = torch.as_tensor(z0, dtype=torch.float32, device=device)
     state = model.initial_state(B, device)
     trace = [z0[0]] if record else None
     for _ in range(max_steps):
-        actions = act(shape, weights[alive], controller_features(shape, z, state))
-        prediction, state = model.step(z, actions, state)
+        actions = act(shape, weights[episode], controller_features(shape, z, state))
+        prediction, state = model.step(z, actions, state, in_place=True)
         mixture = prediction.mixture
         shared = mixture.logpi.shape[-2] == 1
-        draws = [draw(rngs[b], 1, z_dim, shared) for b in alive]
+        draws = [draw(rngs[b], 1, z_dim, shared) for b in episode[live]]
         uniforms, normals = np.concatenate([u for u, _ in draws]), np.concatenate([n for _, n in draws])
-        z_next = sample_mixture(mixture.logpi.cpu().numpy(), mixture.mu.cpu().numpy(),
-                                mixture.logsigma.cpu().numpy(), uniforms, normals, temperature)
-        returns[alive] += 1.0  # the reward of the dream: 1 per step alive (Table 4.6)
-        if record and alive[0] == 0:
+        z_next = np.zeros((len(episode), z_dim), np.float32)
+        z_next[live] = sample_mixture(*(m.cpu().numpy()[live] for m in (mixture.logpi, mixture.mu, mixture.logsigma)),
+                                      uniforms, normals, temperature)
+        returns[episode[live]] += 1.0  # the reward of the dream: 1 per step alive (Table 4.6)
+        if record and episode[0] == 0 and live[0]:
             trace.append(z_next[0])
-        keep = np.ones(len(alive), bool)
         if prediction.done_logit is not None:
-            keep = (model.done_probability(prediction.done_logit) <= done_threshold).cpu().numpy()
-        if not keep.any():
+            live &= (model.done_probability(prediction.done_logit) <= done_threshold).cpu().numpy()
+        if not live.any():
             break
-        if not keep.all():
-            alive, z_next = alive[keep], z_next[keep]
-            state = select_rows(state, torch.as_tensor(keep, device=device))
+        if (~live).sum() >= COMPACT_SHARE * len(live):
+            episode, z_next = episode[live], z_next[live]
+            state = select_rows(state, torch.as_tensor(live, device=device))
+            live = np.ones(len(episode), bool)
         z = torch.as_tensor(z_next, dtype=torch.float32, device=device)
     return returns, (np.stack(trace) if record else None)

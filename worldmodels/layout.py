@@ -66,12 +66,13 @@ def prepare_stage(settings, stage: str) -> Path:
 
 def recorded_settings_agree(settings, stage: str, ignore: tuple[str, ...] = ()) -> bool:
     """Whether the stage's folder has a `settings.json` that agrees with `settings` on everything that
-    changes its results (for the stages' `is_complete`)."""
+    changes its results (for the stages' `is_complete`). A setting the file lacks was added after it was
+    written, with a default that keeps the old behaviour, so it agrees (as in `prepare_stage`)."""
     recorded = stage_dir(settings, stage) / "settings.json"
     if not recorded.exists():
         return False
     previous = read_json(recorded)
-    return all(previous.get(k) == v for k, v in identity(settings).items() if k not in ignore)
+    return all(previous[k] == v for k, v in identity(settings).items() if k not in ignore and k in previous)
 
 
 def upstream_settings(folder: os.PathLike, stage: str) -> dict:

@@ -86,8 +86,8 @@ class DNCCore(nn.Module):
     def initial_state(self, batch: int, device=None, memory_slots: int | None = None):
         return self.dnc.initial_state(batch, memory_slots=memory_slots, device=device)
 
-    def forward(self, x: torch.Tensor, state):
-        return self.dnc(x, state)
+    def forward(self, x: torch.Tensor, state, in_place: bool = False):
+        return self.dnc(x, state, in_place)
 
 
 class Prediction(NamedTuple):
@@ -127,18 +127,23 @@ class MDNRNN(nn.Module):
         """P(the episode ends after this step), calibrated for the training's done_pos_weight."""
         return torch.sigmoid(done_logit - self.done_log_weight)
 
-    def forward(self, z: torch.Tensor, a: torch.Tensor, state=None) -> tuple[Prediction, object]:
-        """`z` (T, B, z), `a` (T, B, A) -> Prediction of step t+1 for each t, new state."""
+    def forward(self, z: torch.Tensor, a: torch.Tensor, state=None,
+                in_place: bool = False) -> tuple[Prediction, object]:
+        """`z` (T, B, z), `a` (T, B, A) -> Prediction of step t+1 for each t, new state. `in_place`
+        (no autograd): the DNC overwrites the passed state's memory and link (see `DNC.forward`)."""
         if state is None:
             state = self.initial_state(z.shape[1], z.device)
-        features, state = self.core(torch.cat([z, a], dim=-1), state)  # (T, B, H)
+        x = torch.cat([z, a], dim=-1)
+        features, state = self.core(x, state, in_place) if in_place and self.model_type == "dnc" else \
+            self.core(x, state)  # (T, B, H)
         return Prediction(self.mdn(features) if self.mdn is not None else None,
                           self.linear(features) if self.linear is not None else None,
                           self.done(features).squeeze(-1) if self.done is not None else None), state
 
-    def step(self, z: torch.Tensor, a: torch.Tensor, state=None) -> tuple[Prediction, object]:
+    def step(self, z: torch.Tensor, a: torch.Tensor, state=None,
+             in_place: bool = False) -> tuple[Prediction, object]:
         """One step: `z` (B, z), `a` (B, A) -> Prediction with batch shape (B,), new state."""
-        prediction, state = self(z.unsqueeze(0), a.unsqueeze(0), state)
+        prediction, state = self(z.unsqueeze(0), a.unsqueeze(0), state, in_place)
         return Prediction(*(None if p is None else
                             (Mixture(*(t[0] for t in p)) if isinstance(p, Mixture) else p[0])
                             for p in prediction)), state

@@ -125,6 +125,10 @@ class ModelSettings(CommonSettings):
     sequence_length: int = setting(128, "truncated-BPTT length", "Tables 4.2, 4.5", minimum=1)
     batch_size: int = setting(16, "rollouts per mini-batch (1 reproduces the thesis)", "ours; thesis "
                               "3.2.2 trained with 1", minimum=1)
+    length_pool: int = setting(0, "batch rollouts of similar length: sort each shuffled pool of "
+                               "LENGTH_POOL x batch_size rollouts by length before cutting it into batches "
+                               "(0 = plain shuffled batches); less padding, the same rollouts per epoch",
+                               "ours (bucketing, as in sequence-to-sequence training)", minimum=0)
     learning_rate: float = setting(1e-3, "Adam learning rate", "Tables 4.2, 4.5, 4.7", minimum=0.0)
     gradient_clip: float = setting(0.0, "clip the gradient norm at this value (0 = off)",
                                    "thesis 3.1.3 (--gradient_clip)", minimum=0.0)
