@@ -113,6 +113,32 @@ def test_bad_tag_files_name_the_file_and_key(monkeypatch, tmp_path, body, messag
     assert message in str(error.value)
 
 
+def test_a_pipeline_is_inherited_through_extends_and_defaults_to_the_five_stages(monkeypatch, tmp_path):
+    write_tag(monkeypatch, tmp_path, "base", 'description = "base"\n')
+    (tmp_path / "child.toml").write_text('description = "c"\nextends = "base"\n'
+                                         'pipeline = ["random_rollouts", "vision", "state_reconstruction --games 3"]\n')
+    (tmp_path / "grandchild.toml").write_text('description = "g"\nextends = "child"\n')
+    assert tags.pipeline("base") == tuple((stage,) for stage in SETTINGS)
+    expected = (("random_rollouts",), ("vision",), ("state_reconstruction", "--games", "3"))
+    assert tags.pipeline("child") == tags.pipeline("grandchild") == expected
+
+
+@pytest.mark.parametrize("pipeline, message", [
+    ('["random_rollouts", "modle"]', "pipeline: unknown step 'modle' (known: random_rollouts, vision, model, "
+                                     "controller, test, dnc_vs_lstm, state_reconstruction)"),
+    ('["model", "random_rollouts"]', "pipeline: the stages must keep their order"),
+    ('["model", "model"]', "pipeline: the stages must keep their order"),
+    ('["model --epoch 3"]', "pipeline: 'model --epoch 3': a stage takes its settings from the tag's [model] section"),
+    ('"model"', "pipeline: expected a list of step names, got 'model'"),
+    ('[]', "pipeline: expected a list of step names"),
+])
+def test_a_bad_pipeline_names_the_file_and_the_step(monkeypatch, tmp_path, pipeline, message):
+    write_tag(monkeypatch, tmp_path, "bad", f'description = "bad"\npipeline = {pipeline}\n')
+    with pytest.raises(UserError) as error:
+        tags.pipeline("bad")
+    assert str(error.value).startswith(f"{tmp_path / 'bad.toml'}: {message}") and "\n" not in str(error.value)
+
+
 def test_unknown_tag_lists_the_known_ones():
     with pytest.raises(UserError, match=r"--tag dtc/mdn-gru: unknown tag \(known: dtc/mdn-dnc"):
         resolve("model", ["--tag", "dtc/mdn-gru"])

@@ -21,6 +21,8 @@ is the exact expected share of a guess drawing every integer uniformly from its 
     python -m worldmodels.dnc_vs_lstm --lstm_from my-lstm --dnc_from my-dnc --rollouts 50
 
 With `--tag` of a `.../model-dnc` or `.../model-lstm` tag the other Model is its twin tag's.
+`python -m worldmodels.run` runs this test as the last step of those tags, after their rollouts,
+their Model and the twin's Model (`needs`), and skips it when its results are complete (`is_complete`).
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ from worldmodels.layout import experiment_dir
 from worldmodels.mdnrnn import MODEL_FILE, load_model
 from worldmodels.plots import plot_bars
 from worldmodels.rollouts import play_random_game
-from worldmodels.settings import build_parser, setting, validate
+from worldmodels.settings import build_parser, identity, setting, validate
 from worldmodels.state_frames import PARTS, decode, part_correct, random_expectation, value_share
 
 GAME = "PommeTeamCompetition"
@@ -98,16 +100,28 @@ def resolve_settings(argv: list[str] | None) -> DncVsLstmSettings:
     return settings
 
 
+def own_kind(tag: str) -> str:
+    """The kind of Model a tag's [model] trains."""
+    return tags.preset(tag, "model").get("model_type", "lstm")
+
+
+def twin_tag(tag: str) -> str | None:
+    """The tag of the other kind's Model (model-lstm <-> model-dnc), if there is one."""
+    own = own_kind(tag)
+    twin = tag[:-len(own)] + ("dnc" if own == "lstm" else "lstm") if tag.endswith(f"model-{own}") else None
+    return twin if twin in tags.names() else None
+
+
 def model_experiments(settings: DncVsLstmSettings) -> dict[str, str]:
     """The experiment of each Model: --lstm_from / --dnc_from, else the tag's own experiment for the
     kind its [model] trains and the twin tag's (model-lstm <-> model-dnc) for the other."""
     found = {"lstm": settings.lstm_from, "dnc": settings.dnc_from}
     if settings.tag:
-        own = tags.preset(settings.tag, "model").get("model_type", "lstm")
+        own = own_kind(settings.tag)
         other = "dnc" if own == "lstm" else "lstm"
         found[own] = found[own] or settings.experiment_name
-        twin = settings.tag[:-len(own)] + other if settings.tag.endswith(f"model-{own}") else None
-        if found[other] is None and twin in tags.names():
+        twin = twin_tag(settings.tag)
+        if found[other] is None and twin:
             found[other] = twin.replace("/", "-")
     for kind in KINDS:
         if found[kind] is None:
@@ -116,11 +130,16 @@ def model_experiments(settings: DncVsLstmSettings) -> dict[str, str]:
     return found
 
 
-def load_models(settings: DncVsLstmSettings, experiments: dict[str, str], device) -> dict[str, tuple]:
+def model_paths(settings: DncVsLstmSettings) -> dict[str, Path]:
+    """The file of each kind's Model."""
+    return {kind: experiment_dir(settings, name) / "model" / MODEL_FILE
+            for kind, name in model_experiments(settings).items()}
+
+
+def load_models(paths: dict[str, Path], device) -> dict[str, tuple]:
     """Each kind's (Model, its settings, its file), checked to be a no-vision Model of that kind."""
     models = {}
-    for kind, name in experiments.items():
-        path = experiment_dir(settings, name) / "model" / MODEL_FILE
+    for kind, path in paths.items():
         if not path.exists():
             raise UserError(f"{path}: no Model here; train it first (python model.py --tag ...), or set "
                             f"--{kind}_from")
@@ -211,12 +230,52 @@ def print_table(results: dict[str, tuple[np.ndarray, np.ndarray]], transitions: 
         print(f"{label:<24}" + "".join(f"{results[c][0][p]:>10.1%} ({results[c][1][p]:>6.1%})" for c in results))
 
 
+# ---------------------------------------------------------------------- for `python -m worldmodels.run`
+
+FLAGS = {f.name for f in dataclasses.fields(DncVsLstmSettings)}  # the run-time flags this test takes
+
+
+def needs(argv: list[str]) -> list[tuple[str, str]]:
+    """The other tags' stages this test reads, as (tag, stage): the twin tag's Model, unless
+    --lstm_from / --dnc_from names where that Model is."""
+    settings = resolve_settings(argv)
+    twin = twin_tag(settings.tag) if settings.tag else None
+    if twin is None or getattr(settings, f"{own_kind(twin)}_from"):
+        return []
+    return [(twin, "model")]
+
+
+def results_path(settings: DncVsLstmSettings) -> Path:
+    return experiment_dir(settings) / "test" / f"{RESULTS}.json"
+
+
+def is_complete(argv: list[str]) -> bool:
+    """Whether the results on disk are for these settings and these Models as they are now: a Model
+    trained further since (its file newer than the results) makes the test run again."""
+    settings = resolve_settings(argv)
+    path = results_path(settings)
+    if not path.exists():
+        return False
+    summary, paths = read_json(path), model_paths(settings)
+    return (all(summary["settings"].get(key) == value for key, value in identity(settings).items())
+            and summary["models"] == {kind: str(p) for kind, p in paths.items()}
+            and all(p.exists() and p.stat().st_mtime <= path.stat().st_mtime for p in paths.values()))
+
+
+def print_saved(argv: list[str]) -> None:
+    """The table of the results on disk (a complete test is not run again)."""
+    summary = read_json(results_path(resolve_settings(argv)))
+    results = {c: (np.array([summary["shares"][c][part] for part in PARTS]),
+                   np.array([summary["value_shares"][c][part] for part in PARTS])) for c in (*KINDS, "random")}
+    print_table(results, summary["transitions"], summary["games"])
+
+
 def main(argv: list[str] | None = None) -> Path:
     # 1. Settings; the two Models and how their training rollouts were played.
     settings = resolve_settings(argv)
     device = torch_device(settings.gpu)
     set_threads(settings.cores)
-    models = load_models(settings, model_experiments(settings), device)
+    models = load_models(model_paths(settings), device)
     policy = rollout_policy(settings, models["lstm"][1])
 
     # 2. Fresh random games, seeded apart from every training rollout (thesis 4.3.2.2).

@@ -1,24 +1,35 @@
-"""`python -m worldmodels.run TAG [FLAGS]`: run the five stages of an experiment tag in order.
+"""`python -m worldmodels.run TAG [FLAGS]`: run the pipeline of an experiment tag, step after step.
 
-Each stage (thesis 3.1.1-3.1.5) runs with `--tag TAG` and the run-time flags given here
-(`--data_dir`, `--cores`, `--gpu`, `--seed`, ...); a stage whose outputs are already complete for
-these settings is skipped, and an interrupted stage resumes where it stopped.
+A tag's pipeline (`pipeline = [...]` in its file, inherited through `extends`) is by default the five
+stages (thesis 3.1.1-3.1.5); some Pommerman tags run fewer and end with an evaluation instead:
+
+    ptc/no-vision/model-lstm, -dnc   random_rollouts, model, dnc_vs_lstm        (thesis 4.3.2, Figure 5.4)
+    ptc/mdn-lstm                     random_rollouts, vision, state_reconstruction   (Table 5.3)
+
+Each step runs with `--tag TAG` and the run-time flags given here (`--data_dir`, `--cores`, `--gpu`,
+`--seed`, ...; an evaluation gets those it takes). A step whose outputs are already complete for
+these settings is skipped (an evaluation then prints its saved table), and an interrupted stage
+resumes where it stopped. An evaluation that reads another tag's stage first runs that tag's
+pipeline up to it: the dnc-vs-lstm test trains the twin's Model (model-lstm <-> model-dnc), the
+reconstruction test the Visions it compares.
 
     python -m worldmodels.run dtc-quick/mdn-dnc --cores 2
+    python -m worldmodels.run ptc-quick/no-vision/model-dnc --cores 2   # rollouts, both Models, the test
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import importlib.util
 import sys
 from pathlib import Path
 from types import ModuleType
 
-from worldmodels.errors import report_errors
+from worldmodels import tags
+from worldmodels.errors import UserError, report_errors
 from worldmodels.layout import stage_dir
 from worldmodels.settings import STAGES, resolve
-from worldmodels.tags import path_of
 
 ROOT = Path(__file__).resolve().parents[1]
 SECTIONS = {"random_rollouts": "3.1.1", "vision": "3.1.2", "model": "3.1.3", "controller": "3.1.4",
@@ -41,38 +52,88 @@ def load_stage(stage: str) -> ModuleType | None:
     return sys.modules[name]
 
 
+def run_stage(tag: str, stage: str, flags: list[str], label: str | None = None) -> bool:
+    """Run one stage of `tag` unless it is complete; False if its script is not built."""
+    module = load_stage(stage)
+    if module is None:
+        return False
+    label = label or stage
+    runs = [["--tag", tag, *flags]]
+    if stage == "test":  # the random agent too, for the comparison of thesis 4.1.1.5
+        runs.append([*runs[0], "--random_agent"])
+    for argv in runs:
+        if module.is_complete(resolve(stage, argv)):
+            print(f"[{label}] complete for these settings; skipped")
+        else:
+            print(f"[{label}] {SCRIPTS[stage]} {' '.join(argv)}")
+            module.main(argv)
+    return True
+
+
+def run_upstream(tag: str, until: str, flags: list[str]) -> None:
+    """Run the stages of `tag`'s pipeline up to `until`, whose outputs an evaluation of another tag reads."""
+    stages = [name for name, *_ in tags.pipeline(tag) if name in STAGES]
+    if until not in stages:
+        raise UserError(f"{tags.path_of(tag)}: pipeline: no {until} stage, and an evaluation reads {tag}'s {until}")
+    for stage in stages[:stages.index(until) + 1]:
+        if not run_stage(tag, stage, flags, label=f"{stage} of {tag}"):
+            raise UserError(f"{SCRIPTS[stage]} (thesis {SECTIONS[stage]}) is not built yet; {tag}'s {until} needs it")
+
+
+def flags_taken(accepted: set[str], flags: list[str]) -> tuple[list[str], list[str]]:
+    """Split `flags` into those an evaluation takes and the others (each flag with its values): the
+    stages' own (--snapshot_interval, --rollouts_from, ...) mean nothing to it."""
+    taken, others, keep = [], [], False
+    for item in flags:
+        if item.startswith("--"):
+            name = item[2:].split("=")[0]
+            keep = name in accepted or (name.startswith("no-") and name[3:] in accepted)  # --no-gpu
+        (taken if keep else others).append(item)
+    return taken, others
+
+
+def run_evaluation(tag: str, name: str, step_flags: list[str], flags: list[str]) -> None:
+    """Run an evaluation (`worldmodels.NAME`) of `tag` after the other tags' stages it reads, unless its
+    results are complete; either way its table is printed."""
+    module = importlib.import_module(f"worldmodels.{name}")
+    taken, others = flags_taken(module.FLAGS, flags)
+    argv = ["--tag", tag, *step_flags, *taken]  # the flags given here last, so they override the tag's
+    for other, stage in module.needs(argv):
+        run_upstream(other, stage, flags)
+    if others:
+        print(f"[{name}] not passed to it: {' '.join(others)}")
+    if module.is_complete(argv):
+        print(f"[{name}] complete for these settings and inputs; skipped")
+        module.print_saved(argv)
+    else:
+        print(f"[{name}] python -m worldmodels.{name} {' '.join(argv)}")
+        module.main(argv)
+
+
 def run(tag: str, flags: list[str]) -> list[str]:
-    """Run every built stage of `tag`; return the names of the stages that ran or were complete."""
-    path_of(tag)  # an unknown tag fails here, before any work
+    """Run the steps of `tag`'s pipeline; return the names of those that ran or were complete."""
+    steps = tags.pipeline(tag)  # an unknown tag or a bad pipeline fails here, before any work
     done = []
-    for stage in STAGES:
-        module = load_stage(stage)
-        if module is None:
-            print(f"{SCRIPTS[stage]} (thesis {SECTIONS[stage]}) is not built yet: the pipeline stops "
+    for name, *step_flags in steps:
+        if name not in STAGES:
+            run_evaluation(tag, name, step_flags, flags)
+        elif not run_stage(tag, name, flags):
+            print(f"{SCRIPTS[name]} (thesis {SECTIONS[name]}) is not built yet: the pipeline stops "
                   f"after {', '.join(done) or 'nothing'}.")
             break
-        runs = [["--tag", tag, *flags]]
-        if stage == "test":  # the random agent too, for the comparison of thesis 4.1.1.5
-            runs.append([*runs[0], "--random_agent"])
-        for argv in runs:
-            settings = resolve(stage, argv)
-            if module.is_complete(settings):
-                print(f"[{stage}] complete for these settings; skipped")
-            else:
-                print(f"[{stage}] {SCRIPTS[stage]} {' '.join(argv)}")
-                module.main(argv)
-        done.append(stage)
+        done.append(name)
     if "test" in done:
-        module.print_table(stage_dir(settings, "test"))
+        load_stage("test").print_table(stage_dir(resolve("test", ["--tag", tag, *flags]), "test"))
     return done
 
 
 @report_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("tag", help="the experiment tag (python -m worldmodels.tags lists them)")
+    parser.add_argument("tag", help="the experiment tag (python -m worldmodels.tags lists them, and shows "
+                                    "a tag's pipeline)")
     parser.add_argument("flags", nargs=argparse.REMAINDER,
-                        help="run-time flags passed to every stage, e.g. --data_dir DIR --cores N")
+                        help="run-time flags passed to every step, e.g. --data_dir DIR --cores N")
     args = parser.parse_args(argv)
     run(args.tag, args.flags)
 

@@ -17,13 +17,17 @@ Flags: `--games N` (default 100, thesis 5.3), `--compare TAG[,TAG...]` (test the
 on the same frames too), and the flags of vision.py that locate the Vision (`--tag`, `--data_dir`,
 `--experiment_name`, `--vision_from`, `--seed`, ...).
 Writes, in the first Vision's folder: `reconstruction.csv` (a row per part, a column per Vision,
-the thesis's percentages beside) and `reconstruction.png` (the same as a bar chart).
+the thesis's percentages beside), `reconstruction.png` (the same as a bar chart) and
+`reconstruction.json` (the Visions' files, the numbers of games and frames, the seed and the shares).
+`python -m worldmodels.run ptc/mdn-lstm` runs this test as its last step, after the compared tags'
+Visions (`needs`), and skips it when its results are complete (`is_complete`).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -31,12 +35,12 @@ import torch
 
 from envs.pommerman import FRAME_LAYOUT
 from worldmodels import seeding
-from worldmodels.artefacts import atomic_write
+from worldmodels.artefacts import atomic_write, read_json, write_json
 from worldmodels.errors import UserError, report_errors
 from worldmodels.layout import stage_dir, upstream_settings
 from worldmodels.plots import plot_bars
 from worldmodels.rollouts import play_random_game
-from worldmodels.settings import resolve
+from worldmodels.settings import VisionSettings, resolve
 from worldmodels.state_frames import PARTS as SCORED_PARTS
 from worldmodels.state_frames import part_correct
 from worldmodels.vae import VISION_FILE, encode_frames, load_vision
@@ -44,7 +48,7 @@ from worldmodels.vae import VISION_FILE, encode_frames, load_vision
 TABLE_5_3 = {"position": {"vae": 0.47, "ae": 0.62}, "ammo": {"vae": 0.52, "ae": 0.64},
              "teammate": {"vae": 0.82, "ae": 0.75}}  # the thesis's shares, VAE and AE
 PARTS = (*TABLE_5_3, *(part for part in SCORED_PARTS if part not in TABLE_5_3))  # Table 5.3's, then 4.3.2.2's
-RESULTS_CSV, RESULTS_PNG = "reconstruction.csv", "reconstruction.png"
+RESULTS_CSV, RESULTS_PNG, RESULTS_JSON = "reconstruction.csv", "reconstruction.png", "reconstruction.json"
 BASELINE = "most common value"  # the column of the trivial reconstruction: every frame's part its most common value
 
 
@@ -123,8 +127,9 @@ def print_table(results: dict[str, dict[str, float]], frames: int, games: int) -
               + "".join(f"{cell:>{len(label) + 3}}" for cell, label in zip(cells, labels, strict=True)))
 
 
-def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
-    # 1. Settings: this test's own flags, then vision.py's, which locate the Vision(s).
+def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list]:
+    """This test's own flags (--games, --compare), and the settings of vision.py that locate each Vision:
+    the first from the other flags, then one per --compare tag."""
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("--games", type=int, default=100)
     parser.add_argument("--compare", default="")
@@ -132,8 +137,44 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     if own.games < 1:
         raise UserError(f"--games: expected a value >= 1, got {own.games}")
     settings = resolve("vision", rest, __doc__)
-    compared = [settings] + [resolve("vision", ["--tag", tag, "--data_dir", settings.data_dir])
-                             for tag in own.compare.split(",") if tag]
+    own.compare = [tag for tag in own.compare.split(",") if tag]
+    return own, [settings] + [resolve("vision", ["--tag", tag, "--data_dir", settings.data_dir]) for tag in own.compare]
+
+
+# ---------------------------------------------------------------------- for `python -m worldmodels.run`
+
+FLAGS = {f.name for f in dataclasses.fields(VisionSettings)} | {"games", "compare"}  # the flags this test takes
+
+
+def needs(argv: list[str]) -> list[tuple[str, str]]:
+    """The other tags' stages this test reads, as (tag, stage): the Vision of each --compare tag."""
+    return [(tag, "vision") for tag in parse(argv)[0].compare]
+
+
+def is_complete(argv: list[str]) -> bool:
+    """Whether the results on disk are for these games and seed and these Visions as they are now: a
+    Vision trained further since (its file newer than the results) makes the test run again."""
+    own, compared = parse(argv)
+    path = stage_dir(compared[0], "vision") / RESULTS_JSON
+    if not path.exists():
+        return False
+    recorded, visions = read_json(path), [stage_dir(s, "vision") / VISION_FILE for s in compared]
+    return ((recorded["games"], recorded["seed"], recorded["visions"]) == (own.games, compared[0].seed,
+                                                                           [str(v) for v in visions])
+            and all(v.exists() and v.stat().st_mtime <= path.stat().st_mtime for v in visions))
+
+
+def print_saved(argv: list[str]) -> None:
+    """The table of the results on disk (a complete test is not run again)."""
+    recorded = read_json(stage_dir(parse(argv)[1][0], "vision") / RESULTS_JSON)
+    print_table({label: recorded["shares"][label] for label in recorded["columns"]}, recorded["frames"],
+                recorded["games"])
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
+    # 1. Settings: this test's own flags, then vision.py's, which locate the Vision(s).
+    own, compared = parse(argv)
+    settings = compared[0]
     visions = [load_pommerman_vision(s) for s in compared]
 
     # 2. Fresh random games, played like the rollouts the first Vision was trained on (thesis 5.3).
@@ -146,7 +187,10 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     print_table(results, len(states), own.games)
     folder = stage_dir(settings, "vision")
     write_results(folder, results, {label: kind for _, label, kind in visions}, len(states), own.games)
-    print(f"written: {folder / RESULTS_CSV}, {folder / RESULTS_PNG}")
+    write_json(folder / RESULTS_JSON, {"visions": [str(stage_dir(s, "vision") / VISION_FILE) for s in compared],
+                                       "games": own.games, "frames": len(states), "seed": settings.seed,
+                                       "columns": list(results), "shares": results})  # (JSON sorts keys)
+    print(f"written: {folder / RESULTS_CSV}, {folder / RESULTS_PNG}, {folder / RESULTS_JSON}")
     return results
 
 

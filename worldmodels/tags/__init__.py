@@ -6,11 +6,16 @@ e.g. `dtc/mdn-dnc` for "[dtc / mdn-dnc / model]" and "[dtc / mdn-dnc / controlle
 
     description = "..."
     extends = "dtc/mdn-lstm"            # optional: start from another tag
+    pipeline = ["random_rollouts", "model", "dnc_vs_lstm"]   # optional: what `worldmodels.run` runs
     [model]                             # common, random_rollouts, vision, model, controller, test
     learning_rate = { value = 1e-4, source = "Table 4.7" }
 
 `[common]` applies to every stage; a stage's own section may override it. Unknown sections, unknown
 keys and values of the wrong type are errors that name the file.
+
+`pipeline` (inherited through `extends`; by default the five stages) lists the steps of
+`python -m worldmodels.run`: stages, in their order, and evaluations (`EVALUATIONS`, each the module
+`worldmodels.NAME`), which may carry flags of their own, e.g. "state_reconstruction --compare TAG".
 """
 
 from __future__ import annotations
@@ -22,10 +27,12 @@ from typing import Any
 import tomllib
 
 from worldmodels.errors import UserError
-from worldmodels.settings import SETTINGS, CommonSettings, coerce, field_types
+from worldmodels.settings import SETTINGS, STAGES, CommonSettings, coerce, field_types
 
 TAGS_DIR = Path(__file__).resolve().parent
 SECTIONS = ("common",) + tuple(SETTINGS)
+EVALUATIONS = ("dnc_vs_lstm", "state_reconstruction")  # tests beside test.py, thesis 4.3.2.2 and Table 5.3
+STEPS = STAGES + EVALUATIONS
 
 
 @dataclass
@@ -37,6 +44,7 @@ class Tag:
     path: Path
     extends: str | None = None
     values: dict[str, dict[str, tuple[Any, str]]] = field(default_factory=dict)
+    pipeline: tuple[tuple[str, ...], ...] = tuple((stage,) for stage in STAGES)  # steps, each (name, *flags)
 
 
 def names() -> list[str]:
@@ -61,7 +69,7 @@ def load(name: str, _seen: tuple[str, ...] = ()) -> Tag:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as error:
         raise UserError(f"{path}: not valid TOML ({error})") from error
-    unknown = set(raw) - set(SECTIONS) - {"description", "extends"}
+    unknown = set(raw) - set(SECTIONS) - {"description", "extends", "pipeline"}
     if unknown:
         raise UserError(f"{path}: unknown section(s) {sorted(unknown)} (expected {list(SECTIONS)})")
     if not isinstance(raw.get("description"), str):
@@ -69,11 +77,30 @@ def load(name: str, _seen: tuple[str, ...] = ()) -> Tag:
     extends = raw.get("extends")
     tag = (load(extends, _seen + (name,)) if extends else Tag(name, "", path))
     tag = Tag(name, raw["description"], path, extends,
-              {section: dict(values) for section, values in tag.values.items()})
+              {section: dict(values) for section, values in tag.values.items()},
+              _pipeline(path, raw["pipeline"]) if "pipeline" in raw else tag.pipeline)
     for section in SECTIONS:
         for key, entry in raw.get(section, {}).items():
             tag.values.setdefault(section, {})[key] = _entry(path, section, key, entry)
     return tag
+
+
+def _pipeline(path: Path, entries) -> tuple[tuple[str, ...], ...]:
+    """Check a `pipeline`: known step names, stages in the thesis's order and without flags (a stage
+    takes its settings from the tag's sections); each step becomes (name, *flags)."""
+    if not (isinstance(entries, list) and entries and all(isinstance(e, str) and e.split() for e in entries)):
+        raise UserError(f"{path}: pipeline: expected a list of step names, got {entries!r}")
+    steps = tuple(tuple(entry.split()) for entry in entries)
+    for name, *flags in steps:
+        if name not in STEPS:
+            raise UserError(f"{path}: pipeline: unknown step {name!r} (known: {', '.join(STEPS)})")
+        if flags and name in STAGES:
+            raise UserError(f"{path}: pipeline: {' '.join([name, *flags])!r}: a stage takes its settings from "
+                            f"the tag's [{name}] section, not from flags")
+    stages = [name for name, *_ in steps if name in STAGES]
+    if stages != sorted(set(stages), key=STAGES.index):
+        raise UserError(f"{path}: pipeline: the stages must keep their order ({', '.join(STAGES)}), each once")
+    return steps
 
 
 def _entry(path: Path, section: str, key: str, entry) -> tuple[Any, str]:
@@ -87,6 +114,11 @@ def _entry(path: Path, section: str, key: str, entry) -> tuple[Any, str]:
     if key in ("tag", "data_dir", "cores", "gpu", "no_resume", "resume_from"):
         raise UserError(f"{where}: {key!r} is a run-time flag, not part of an experiment")
     return coerce(annotations[key], entry["value"], where), entry["source"]
+
+
+def pipeline(name: str) -> tuple[tuple[str, ...], ...]:
+    """The steps `python -m worldmodels.run` runs for a tag, each (name, *flags)."""
+    return load(name).pipeline
 
 
 def preset(name: str, stage: str) -> dict[str, Any]:

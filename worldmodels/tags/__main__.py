@@ -20,6 +20,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     tag = load(args.tag)
     print(f"{tag.name}: {tag.description}" + (f" (extends {tag.extends})" if tag.extends else ""))
+    print("pipeline: " + ", ".join(" ".join(step) for step in tag.pipeline))
     for section in SECTIONS:
         entries = tag.values.get(section, {})
         if entries:
