@@ -181,6 +181,26 @@ def test_identity_leaves_out_run_time_settings():
     assert identity(a) != identity(resolve("random_rollouts", ["--seed", "1"]))
 
 
+def test_a_setting_missing_from_an_older_record_counts_as_its_default(tmp_path):
+    from worldmodels.artefacts import write_json
+    from worldmodels.layout import prepare_stage, recorded_settings_agree, stage_dir
+    from worldmodels.settings import to_dict
+
+    def record_without_length_pool(argv):
+        settings = resolve("model", ["--data_dir", str(tmp_path), *argv])
+        recorded = {k: v for k, v in to_dict(settings).items() if k != "length_pool"}
+        stage_dir(settings, "model").mkdir(parents=True, exist_ok=True)
+        write_json(stage_dir(settings, "model") / "settings.json", recorded)
+        return settings
+
+    assert recorded_settings_agree(record_without_length_pool([]), "model")
+    prepare_stage(record_without_length_pool([]), "model")  # resumes
+    pooled = record_without_length_pool(["--length_pool", "16"])
+    assert not recorded_settings_agree(pooled, "model")
+    with pytest.raises(UserError, match="--length_pool 0 there, 16 here"):
+        prepare_stage(pooled, "model")
+
+
 def test_help_documents_every_flag_with_default_and_source():
     out = subprocess.run([sys.executable, "random_rollouts.py", "--help"], cwd=ROOT, capture_output=True,
                          text=True, check=True).stdout

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from worldmodels.artefacts import read_json, remove_temporaries, write_json
 from worldmodels.errors import UserError
-from worldmodels.settings import identity, to_dict
+from worldmodels.settings import identity, recorded_identity, to_dict
 
 _FROM = {"random_rollouts": "rollouts_from", "vision": "vision_from", "model": "model_from"}
 
@@ -50,9 +50,9 @@ def prepare_stage(settings, stage: str) -> Path:
     if settings.no_resume and folder.exists():
         shutil.rmtree(folder)
     elif recorded.exists():
-        previous = read_json(recorded)
+        previous = recorded_identity(settings, read_json(recorded))
         current = identity(settings)
-        differ = [key for key in current if key in previous and previous[key] != current[key]]
+        differ = [key for key in current if previous[key] != current[key]]
         if differ:
             changes = ", ".join(f"--{key} {previous[key]} there, {current[key]} here" for key in differ[:4])
             raise UserError(f"{recorded}: this folder was made with other settings ({changes}); "
@@ -66,13 +66,12 @@ def prepare_stage(settings, stage: str) -> Path:
 
 def recorded_settings_agree(settings, stage: str, ignore: tuple[str, ...] = ()) -> bool:
     """Whether the stage's folder has a `settings.json` that agrees with `settings` on everything that
-    changes its results (for the stages' `is_complete`). A setting the file lacks was added after it was
-    written, with a default that keeps the old behaviour, so it agrees (as in `prepare_stage`)."""
+    changes its results (for the stages' `is_complete`; a setting the file lacks had its default)."""
     recorded = stage_dir(settings, stage) / "settings.json"
     if not recorded.exists():
         return False
-    previous = read_json(recorded)
-    return all(previous[k] == v for k, v in identity(settings).items() if k not in ignore and k in previous)
+    previous = recorded_identity(settings, read_json(recorded))
+    return all(previous[k] == v for k, v in identity(settings).items() if k not in ignore)
 
 
 def upstream_settings(folder: os.PathLike, stage: str) -> dict:

@@ -378,3 +378,10 @@ def identity(settings) -> dict[str, Any]:
     """The settings that determine what a stage computes (a rerun must agree on them to resume)."""
     return {f.name: to_dict(settings)[f.name] for f in dataclasses.fields(settings)
             if f.metadata["identity"]}
+
+
+def recorded_identity(settings, recorded: dict) -> dict[str, Any]:
+    """`identity` as a stage's recorded settings give it. A setting the record lacks was added after
+    it was written, so it held the setting's default (the behaviour before the setting existed)."""
+    defaults = {f.name: to_dict(type(settings)())[f.name] for f in dataclasses.fields(settings)}
+    return {key: recorded.get(key, defaults[key]) for key in identity(settings)}
