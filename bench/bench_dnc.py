@@ -9,12 +9,14 @@ outputs are checked against the `DNC`'s before anything is timed).
     python bench/bench_dnc.py                  # 2 threads, 16 timesteps, best of 3
     python bench/bench_dnc.py --threads 1 --repeats 5
     python bench/bench_dnc.py --quick          # B = 32 only, fewer repeats
+    python bench/bench_dnc.py --memory_only    # the saved-bytes counts only, no timing
 
 Time: the best (minimum) of `--repeats` forward+backward passes over `--steps` timesteps,
 divided by the timesteps, after one warm-up pass (which also compiles the Numba kernels).
 Activation memory: the bytes of the distinct tensor storages autograd keeps for backward
 (counted with `torch.autograd.graph.saved_tensors_hooks`), divided by the timesteps; on CUDA also
-the peak allocated memory.
+the peak allocated memory. The counts do not depend on the machine or its load (`--memory_only`
+prints them without timing anything).
 """
 
 from __future__ import annotations
@@ -98,8 +100,12 @@ def saved_bytes(run, model) -> int:
     return sum(seen.values()), out
 
 
-def measure(name, model, forward, B, T, X, repeats, device):
+def measure(name, model, forward, B, T, X, repeats, device, timed=True):
     x = torch.randn(T, B, X, device=device, generator=None)
+    if not timed:
+        nbytes, y = saved_bytes(lambda: forward(model, x), model)
+        del y
+        return dict(name=name, B=B, ms=None, median_ms=None, mib=nbytes / T / 2**20, peak_mib=None)
     forward(model, x).sum().backward()  # warm-up (compiles kernels)
     model.zero_grad(set_to_none=True)
     if device.type == "cuda":
@@ -134,14 +140,18 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="B = 32 only, 2 repeats")
     ap.add_argument("--gpu", action="store_true", help="run on CUDA (when available)")
     ap.add_argument("--no_tune_allocator", action="store_true", help="leave glibc malloc as it is")
+    ap.add_argument("--memory_only", action="store_true",
+                    help="only count the saved bytes per timestep (no timing: the counts do not depend on load)")
     a = ap.parse_args(argv)
+    timed = not a.memory_only
     torch.set_num_threads(a.threads)
     tuned = False if a.no_tune_allocator else tune_allocator()
     device = torch.device("cuda" if a.gpu and torch.cuda.is_available() else "cpu")
     repeats = 2 if a.quick else a.repeats
     T, X, Y, H, W, R = a.steps, 32, 32, 256, 64, 4
     print(f"DNC benchmark: {device}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
-          f"T={T}, X={X}, H={H}, W={W}, R={R}, malloc tuned: {tuned}, best of {repeats}")
+          f"T={T}, X={X}, H={H}, W={W}, R={R}, malloc tuned: {tuned}, "
+          + (f"best of {repeats}" if timed else "saved bytes only, nothing timed"))
     print(f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} at start")
 
     def build(N, **kw):
@@ -158,18 +168,28 @@ def main(argv=None) -> int:
 
     rows = []
     batches = [32] if a.quick else [1, 32]
+
+    def run(name, model, forward, B):
+        rows.append(measure(name, model, forward, B, T, X, repeats, device, timed))
+
     for B in batches:
-        rows.append(measure("N=256 reference (autograd)", build(256), reference_forward, B, T, X, repeats, device))
-        rows.append(measure("N=256 dense (fused)", build(256), dnc_forward, B, T, X, repeats, device))
-        rows.append(measure("N=256 sparse K=8", build(256, sparse_k=8), dnc_forward, B, T, X, repeats, device))
+        run("N=256 reference (autograd)", build(256), reference_forward, B)
+        run("N=256 dense (fused)", build(256), dnc_forward, B)
+        run("N=256 sparse K=8", build(256, sparse_k=8), dnc_forward, B)
     for B in batches:
-        rows.append(measure("N=1024 dense (fused)", build(1024), dnc_forward, B, T, X, repeats, device))
-        rows.append(measure("N=1024 sparse K=8", build(1024, sparse_k=8), dnc_forward, B, T, X, repeats, device))
+        run("N=1024 dense (fused)", build(1024), dnc_forward, B)
+        run("N=1024 sparse K=8", build(1024, sparse_k=8), dnc_forward, B)
 
     print()
-    print(f"{'configuration':30s} {'B':>3s} {'ms/step':>9s} {'median':>9s} {'steps/s':>9s} {'saved MiB/step':>15s}"
-          + ("  peak MiB/step" if device.type == "cuda" else ""))
+    if timed:
+        print(f"{'configuration':30s} {'B':>3s} {'ms/step':>9s} {'median':>9s} {'steps/s':>9s} "
+              f"{'saved MiB/step':>15s}" + ("  peak MiB/step" if device.type == "cuda" else ""))
+    else:
+        print(f"{'configuration':30s} {'B':>3s} {'saved MiB/step':>15s} {'saved KiB/step':>15s}")
     for r in rows:
+        if not timed:
+            print(f"{r['name']:30s} {r['B']:3d} {r['mib']:15.2f} {r['mib'] * 1024:15.1f}")
+            continue
         line = (f"{r['name']:30s} {r['B']:3d} {r['ms']:9.2f} {r['median_ms']:9.2f} {r['B'] * 1e3 / r['ms']:9.0f} "
                 f"{r['mib']:15.2f}")
         if r["peak_mib"] is not None:
@@ -179,29 +199,30 @@ def main(argv=None) -> int:
     def get(name, B):
         return next(r for r in rows if r["name"] == name and r["B"] == B)
 
+    def faster(a, b):
+        return f"{a['ms'] / b['ms']:.2f}x faster, " if timed else ""
+
     print("\nratios (same process, same machine):")
     for B in batches:
         ref, dense = get("N=256 reference (autograd)", B), get("N=256 dense (fused)", B)
         sparse = get("N=256 sparse K=8", B)
         d4, s4 = get("N=1024 dense (fused)", B), get("N=1024 sparse K=8", B)
-        print(f"  B={B:2d}: dense fused vs reference: {ref['ms'] / dense['ms']:.2f}x faster, "
-              f"{dense['mib'] / ref['mib']:.2f}x the memory")
-        print(f"  B={B:2d}: N=256  sparse vs dense: {dense['ms'] / sparse['ms']:.2f}x faster, "
-              f"{sparse['mib'] / dense['mib']:.2f}x the memory")
-        print(f"  B={B:2d}: N=1024 sparse vs dense: {d4['ms'] / s4['ms']:.2f}x faster, "
-              f"{s4['mib'] / d4['mib']:.2f}x the memory")
+        for label, slow, fast in (("dense fused vs reference", ref, dense), ("N=256  sparse vs dense", dense, sparse),
+                                  ("N=1024 sparse vs dense", d4, s4)):
+            print(f"  B={B:2d}: {label}: {faster(slow, fast)}{fast['mib'] / slow['mib']:.3f}x the memory")
     dense32, d4, s4 = get("N=256 dense (fused)", 32), get("N=1024 dense (fused)", 32), get("N=1024 sparse K=8", 32)
     s256 = get("N=256 sparse K=8", 32)
     print("\ntargets (issue 3, 2 CPU cores):")
     def verdict(ok):
         return "met" if ok else "NOT met"
 
-    print(f"  <= 10 ms/step at B=32 dense:           {dense32['ms']:.2f} ms  {verdict(dense32['ms'] <= 10)}")
-    speedup = d4["ms"] / s4["ms"]
-    print(f"  sparse >= 3x faster at N=1024 (B=32):  {speedup:.2f}x  {verdict(speedup >= 3)}")
+    if timed:
+        print(f"  <= 10 ms/step at B=32 dense:           {dense32['ms']:.2f} ms  {verdict(dense32['ms'] <= 10)}")
+        speedup = d4["ms"] / s4["ms"]
+        print(f"  sparse >= 3x faster at N=1024 (B=32):  {speedup:.2f}x  {verdict(speedup >= 3)}")
     for label, s, d in (("N=1024", s4, d4), ("N=256", s256, dense32)):
         ratio = s["mib"] / d["mib"]
-        print(f"  sparse memory <= 1/4 dense ({label}):   {ratio:.3f}  {'met' if ratio <= 0.25 else 'NOT met'}")
+        print(f"  sparse memory <= 1/4 dense ({label}):   {ratio:.3f}  {verdict(ratio <= 0.25)}")
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Fused CPU kernels (Numba) for the dense link: one pass over `[B, N, N]` forward and backward.
+"""Fused CPU kernels (Numba): the dense link (one pass over `[B, N, N]` each way), the
+erase-and-write, and the sparse link's directional weightings (with the read modes' mix).
 
 `DenseLink` (dnc/link.py) calls these for contiguous CPU tensors when Numba is importable, and
 falls back to batched torch operations otherwise (CUDA, or no Numba). Each kernel works on one row
@@ -155,9 +156,9 @@ def _erase_write_backward(memory, w, erase, vector, grad, grad_memory, grad_w, g
             grad_w[b, i] = acc
 
 
-def _sparse_directional_forward(values, index, wr, fwd, bwd):  # pragma: no cover - compiled
-    """Sparse `fwd = L w^r` (a gather) and `bwd = L^T w^r` (a scatter) for `L` stored as
-    `values, index [B, N, K]`; `wr, fwd, bwd [B, R, N]` (outputs overwritten)."""
+def _sparse_mix_forward(values, index, wr, mode_b, mode_f, out):  # pragma: no cover - compiled
+    """`out = mode_b * (L^T w^r) + mode_f * (L w^r)` per head, for `L` stored as `values, index
+    [B, N, K]`; `wr, out [B, R, N]`, `mode_b, mode_f [B, R]` (out overwritten)."""
     B, N, C = values.shape
     R = wr.shape[1]
     for b in prange(B):
@@ -165,22 +166,25 @@ def _sparse_directional_forward(values, index, wr, fwd, bwd):  # pragma: no cove
         idx = index[b]
         for r in range(R):
             w = wr[b, r]
-            f = fwd[b, r]
-            bw = bwd[b, r]
+            o = out[b, r]
+            mb = mode_b[b, r]
+            mf = mode_f[b, r]
             for j in range(N):
-                bw[j] = 0.0
+                o[j] = 0.0
             for i in range(N):
                 acc = 0.0
-                wi = w[i]
+                wi = w[i] * mb
                 for c in range(C):
                     j = idx[i, c]
                     acc += v[i, c] * w[j]
-                    bw[j] += v[i, c] * wi
-                f[i] = acc
+                    o[j] += v[i, c] * wi
+                o[i] += mf * acc
 
 
-def _sparse_directional_backward(values, index, wr, grad_fwd, grad_bwd, grad_values, grad_wr):  # pragma: no cover
-    """Gradients of `_sparse_directional_forward` with respect to `values` and `wr`."""
+def _sparse_mix_backward(values, index, wr, mode_b, mode_f, grad, grad_values, grad_wr, grad_mode_b,
+                         grad_mode_f):  # pragma: no cover - compiled
+    """Gradients of `_sparse_mix_forward` with respect to `values`, `wr`, `mode_b` and `mode_f`,
+    in one pass (the directional weightings the modes' gradient needs are summed on the way)."""
     B, N, C = values.shape
     R = wr.shape[1]
     for b in prange(B):
@@ -192,21 +196,32 @@ def _sparse_directional_backward(values, index, wr, grad_fwd, grad_bwd, grad_val
                 gv[i, c] = 0.0
         for r in range(R):
             w = wr[b, r]
-            gf = grad_fwd[b, r]
-            gb = grad_bwd[b, r]
+            g = grad[b, r]
             gw = grad_wr[b, r]
+            mb = mode_b[b, r]
+            mf = mode_f[b, r]
             for j in range(N):
                 gw[j] = 0.0
+            sum_b = 0.0
+            sum_f = 0.0
             for i in range(N):
-                gfi = gf[i]
+                gfi = mf * g[i]
                 wi = w[i]
-                acc = 0.0
+                acc_f = 0.0
+                acc_b = 0.0
                 for c in range(C):
                     j = idx[i, c]
-                    gv[i, c] += gfi * w[j] + gb[j] * wi
-                    gw[j] += gfi * v[i, c]
-                    acc += gb[j] * v[i, c]
-                gw[i] += acc
+                    vic = v[i, c]
+                    gj = g[j]
+                    gv[i, c] += gfi * w[j] + mb * gj * wi
+                    gw[j] += gfi * vic
+                    acc_b += gj * vic
+                    acc_f += vic * w[j]
+                gw[i] += mb * acc_b
+                sum_b += wi * acc_b  # sum_j g_j b_j
+                sum_f += g[i] * acc_f  # sum_i g_i f_i
+            grad_mode_b[b, r] = sum_b
+            grad_mode_f[b, r] = sum_f
 
 
 def _compile(fn):
@@ -221,5 +236,6 @@ def _compile(fn):
 KERNELS = {
     fn.__name__.lstrip("_"): _compile(fn)
     for fn in (_link_forward, _link_backward, _erase_write_forward, _erase_write_backward,
-               _sparse_directional_forward, _sparse_directional_backward)
+               _sparse_mix_forward,
+               _sparse_mix_backward)
 }

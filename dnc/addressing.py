@@ -86,6 +86,70 @@ def content_weighting(
     return torch.softmax(similarity * strengths.unsqueeze(-1), dim=-1)
 
 
+def _content_forward(memory, keys, strengths, scale):
+    """`scale * C(M, k, beta)` and what `WeightedContent.backward` needs (`[B, H, N]` similarity,
+    `[B, N]` and `[B, H]` norms)."""
+    dot = torch.bmm(keys, memory.transpose(1, 2))  # (B, H, N)
+    memory_norm = torch.sqrt(torch.linalg.vector_norm(memory, dim=-1).square() + EPSILON)  # (B, N)
+    key_norm = torch.sqrt(keys.pow(2).sum(-1) + EPSILON)  # (B, H)
+    similarity = dot.div_(key_norm.unsqueeze(2) * memory_norm.unsqueeze(1) + EPSILON)
+    weighting = torch.softmax(similarity * strengths.unsqueeze(-1), dim=-1)
+    return weighting.mul_(scale.unsqueeze(-1)), similarity, memory_norm, key_norm
+
+
+class WeightedContent(torch.autograd.Function):
+    """`(M, k, beta, s) -> s * C(M, k, beta)`, `[B, H, N]`: the content weighting (eq. 3) times a
+    per-key scale (`pi_c` for the reads, `g^w (1 - g^a)` for the write, eqs. 7 and 12).
+
+    Saves `M` (the state's own tensor), the keys (views of the interface vector), the `[B, H]`
+    strengths and scales, one `[B, H, N]` tensor (the cosine similarity) and the `[B, N]` memory
+    norms; the softmax and the denominators are recomputed in backward. Because the scale is
+    inside, the weighting itself need not be kept for its gradient.
+    """
+
+    @staticmethod
+    def forward(ctx, memory, keys, strengths, scale):
+        out, similarity, memory_norm, key_norm = _content_forward(memory, keys, strengths, scale)
+        ctx.save_for_backward(memory, keys, strengths, scale, similarity, memory_norm, key_norm)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        memory, keys, strengths, scale, similarity, memory_norm, key_norm = ctx.saved_tensors
+        weighting = torch.softmax(similarity * strengths.unsqueeze(-1), dim=-1)  # (B, H, N)
+        grad_scale = (grad * weighting).sum(-1)
+        grad_w = grad * scale.unsqueeze(-1)
+        grad_z = weighting * (grad_w - (grad_w * weighting).sum(-1, keepdim=True))  # softmax backward
+        grad_strengths = (grad_z * similarity).sum(-1)
+        grad_sim = grad_z.mul_(strengths.unsqueeze(-1))
+        # cosine similarity: dot / denominator
+        grad_dot = grad_sim.div_(key_norm.unsqueeze(2) * memory_norm.unsqueeze(1) + EPSILON)  # (B, H, N)
+        grad_den = -grad_dot * similarity
+        scale_k = (grad_den * memory_norm.unsqueeze(1)).sum(-1) / key_norm  # (B, H)
+        grad_keys = torch.bmm(grad_dot, memory).addcmul_(keys, scale_k.unsqueeze(-1))
+        scale_m = (grad_den * key_norm.unsqueeze(2)).sum(1) / memory_norm  # (B, N)
+        grad_memory = torch.bmm(grad_dot.transpose(1, 2), keys)  # (B, N, W)
+        grad_memory.addcmul_(memory, scale_m.unsqueeze(-1))
+        return grad_memory, grad_keys, grad_strengths, grad_scale
+
+
+def weighted_content(
+    memory: torch.Tensor, keys: torch.Tensor, strengths: torch.Tensor, scale: torch.Tensor
+) -> torch.Tensor:
+    """`scale * content_weighting(memory, keys, strengths)` by `WeightedContent` (same values).
+
+    Args:
+      memory: `[B, N, W]`; keys: `[B, H, W]`; strengths: `[B, H]`; scale: `[B, H]`.
+
+    Returns:
+      `[B, H, N]`.
+    """
+    if torch.is_grad_enabled():
+        return WeightedContent.apply(memory, keys, strengths, scale)
+    return _content_forward(memory, keys, strengths, scale)[0]
+
+
 def retention(free_gates: torch.Tensor, prev_read_weights: torch.Tensor) -> torch.Tensor:
     """Memory retention vector `psi_t = prod_r (1 - f_r * w^r_{t-1, r})` (eq. 4).
 
@@ -139,6 +203,111 @@ def allocation(u: torch.Tensor) -> torch.Tensor:
     exclusive = torch.cumprod(torch.cat([torch.ones_like(s[:, :1]), s[:, :-1]], dim=-1), dim=-1)
     a_sorted = (1.0 - s) * exclusive  # (B, N)
     return torch.zeros_like(a_sorted).scatter(-1, phi, a_sorted)
+
+
+def _exclusive_cumprod(s: torch.Tensor, dim: int) -> torch.Tensor:
+    """`[1, s_0, s_0 s_1, ...]` along `dim` (as `allocation` computes it)."""
+    ones = torch.ones_like(s.narrow(dim, 0, 1))
+    return torch.cumprod(torch.cat([ones, s.narrow(dim, 0, s.shape[dim] - 1)], dim=dim), dim=dim)
+
+
+def _usage_allocation_forward(prev_usage, prev_write_weights, prev_read_weights, free_gates, gate):
+    """`u_t` (eqs. 4, 5) and `gate * a_t` (eq. 6), plus the permutation `phi` (`[B, N]` int64)."""
+    psi = torch.prod(1.0 - free_gates.unsqueeze(-1) * prev_read_weights, dim=1)
+    w = prev_write_weights
+    u = (prev_usage + w - prev_usage * w) * psi
+    s, phi = torch.sort(EPSILON + (1.0 - EPSILON) * u, dim=-1, stable=True)
+    a_sorted = (1.0 - s) * _exclusive_cumprod(s, -1)
+    alloc = torch.zeros_like(a_sorted).scatter_(-1, phi, a_sorted.mul_(gate))
+    return u, alloc, phi
+
+
+class UsageAllocation(torch.autograd.Function):
+    """`(u_{t-1}, w^w_{t-1}, w^r_{t-1}, f, g) -> (u_t, g a_t)`: retention, usage and allocation
+    (eqs. 4-6) in one Function, with the gate `g = g^w g^a` of eq. 7 applied to the allocation.
+
+    Same values as `retention`, `usage`, `allocation` and the product. Saves the state's own
+    tensors (`u_{t-1}`, `w^w_{t-1}`, `w^r_{t-1}`, and `u_t`, which the next step saves as its
+    `u_{t-1}`), the `[B, R]` free gates, the gate, and the sort's permutation as int32: one `[B, N]`
+    float and one `[B, N]` int32 per step where autograd keeps about nine `[B, N]` and one
+    `[B, R, N]`. The backward recomputes the retention, the sorted usage and its products.
+    The gradient flows through the sorted values, not the permutation (as `allocation`).
+    `w^w_{t-1}` gets a gradient only when it requires one (`stop_usage_gradient=False`).
+    """
+
+    @staticmethod
+    def forward(ctx, prev_usage, prev_write_weights, prev_read_weights, free_gates, gate):
+        ctx.set_materialize_grads(False)
+        u, alloc, phi = _usage_allocation_forward(prev_usage, prev_write_weights, prev_read_weights,
+                                                  free_gates, gate)
+        ctx.save_for_backward(prev_usage, prev_write_weights, prev_read_weights, free_gates, gate, u,
+                              phi.to(torch.int32))
+        return u, alloc
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_u, grad_alloc):
+        u_prev, w, wr, f, gate, u, phi = ctx.saved_tensors
+        phi = phi.long()
+        grad_gate = None
+        g = torch.zeros_like(u) if grad_u is None else grad_u.clone()  # total gradient at u_t
+        if grad_alloc is not None:
+            s = (EPSILON + (1.0 - EPSILON) * u).gather(-1, phi)  # (B, N) sorted
+            exclusive = _exclusive_cumprod(s, -1)
+            a_sorted = (1.0 - s) * exclusive
+            g_sorted = grad_alloc.gather(-1, phi)
+            grad_gate = (g_sorted * a_sorted).sum(-1, keepdim=True)
+            g_a = g_sorted.mul_(gate)  # at a_sorted
+            # a_j = (1 - s_j) prod_{i<j} s_i: d/ds_m = -g_m prod_{i<m} s_i + sum_{j>m} g_j a_j / s_m
+            tail = (g_a * a_sorted).flip(-1).cumsum(-1).flip(-1)  # sum_{j>=m}
+            later = torch.cat([tail[:, 1:], torch.zeros_like(tail[:, :1])], dim=-1)  # sum_{j>m}
+            grad_s = later.div_(s).sub_(g_a * exclusive)
+            g.scatter_add_(-1, phi, grad_s.mul_(1.0 - EPSILON))
+        # u_t = q psi with q = u_{t-1} + w - u_{t-1} w, psi = prod_r y_r, y_r = 1 - f_r w^r_r
+        y = 1.0 - f.unsqueeze(-1) * wr  # (B, R, N)
+        psi = torch.prod(y, dim=1)
+        g_q = g * psi
+        grad_u_prev = g_q * (1.0 - w) if ctx.needs_input_grad[0] else None
+        grad_w = g_q * (1.0 - u_prev) if ctx.needs_input_grad[1] else None
+        grad_wr = grad_f = None
+        if ctx.needs_input_grad[2] or ctx.needs_input_grad[3]:
+            grad_psi = g * (u_prev + w - u_prev * w)
+            # prod over r' != r, without dividing by y_r (which may be zero)
+            before = _exclusive_cumprod(y, 1)
+            after = _exclusive_cumprod(y.flip(1), 1).flip(1)
+            grad_y = (before * after).mul_(grad_psi.unsqueeze(1))  # (B, R, N)
+            if ctx.needs_input_grad[2]:
+                grad_wr = -grad_y * f.unsqueeze(-1)
+            if ctx.needs_input_grad[3]:
+                grad_f = -(grad_y * wr).sum(-1)
+        return grad_u_prev, grad_w, grad_wr, grad_f, grad_gate
+
+
+def usage_allocation(
+    prev_usage: torch.Tensor,
+    prev_write_weights: torch.Tensor,
+    prev_read_weights: torch.Tensor,
+    free_gates: torch.Tensor,
+    gate: torch.Tensor,
+    stop_gradient: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`UsageAllocation.apply`: `(u_t, gate * a_t)`, each `[B, N]`.
+
+    The same values as `u = usage(prev_usage, prev_write_weights, retention(free_gates,
+    prev_read_weights), stop_gradient)` and `gate * allocation(u)`.
+
+    Args:
+      prev_usage: `[B, N]` `u_{t-1}`.
+      prev_write_weights: `[B, N]` `w^w_{t-1}` (detached here when `stop_gradient`).
+      prev_read_weights: `[B, R, N]` `w^r_{t-1}`.
+      free_gates: `[B, R]`.
+      gate: `[B, 1]`, `g^w g^a` (eq. 7).
+    """
+    w = prev_write_weights.detach() if stop_gradient else prev_write_weights
+    if torch.is_grad_enabled():
+        return UsageAllocation.apply(prev_usage, w, prev_read_weights, free_gates, gate)
+    return _usage_allocation_forward(prev_usage, w, prev_read_weights, free_gates, gate)[:2]
+
 
 
 def write_weighting(

@@ -37,7 +37,7 @@ class DNCState(NamedTuple):
     | `write_weights` | `[B, N]` | write weighting `w^w_t` |
     | `read_weights` | `[B, R, N]` | read weightings `w^r_t` |
     | `link` | `[B, N, N]` dense, `[B, N, K]` sparse | link `L_t` (sparse: its values) |
-    | `link_index` | `[B, N, 0]` dense, `[B, N, K]` sparse | int64 column of each sparse value |
+    | `link_index` | `[B, N, 0]` dense, `[B, N, K]` sparse | int32 column of each sparse value |
     """
 
     h: torch.Tensor
@@ -65,7 +65,7 @@ class DNCState(NamedTuple):
         return DNCState(*(t.detach() for t in self))
 
     def to(self, *args, **kwargs) -> DNCState:
-        """`Tensor.to` on every field (device and/or float dtype; `link_index` stays int64)."""
+        """`Tensor.to` on every field (device and/or float dtype; `link_index` stays int32)."""
         out = []
         for name, t in zip(self._fields, self, strict=True):
             if name == "link_index":
@@ -102,22 +102,26 @@ class DNCState(NamedTuple):
 
     @classmethod
     def from_numpy(cls, arrays: dict, device=None, dtype=None) -> DNCState:
-        """The inverse of `to_numpy`; `arrays` may be an `np.load(..., allow_pickle=False)` result."""
+        """The inverse of `to_numpy`; `arrays` may be an `np.load(..., allow_pickle=False)` result.
+
+        `link_index` becomes int32 (states saved before it was int32 held int64)."""
         missing = [f for f in cls._fields if f not in arrays]
         if missing:
             raise KeyError(f"DNC state arrays lack {missing}")
         out = []
         for name in cls._fields:
             t = torch.from_numpy(np.asarray(arrays[name]).copy()).to(device)
-            if dtype is not None and name != "link_index":
+            if name == "link_index":
+                t = t.to(torch.int32)
+            elif dtype is not None:
                 t = t.to(dtype)
             out.append(t)
         return cls(*out)
 
 
 def _initial_link_index(batch: int, slots: int, k: int, device) -> torch.Tensor:
-    """`[B, N, K]` columns `0..K-1` in each row (their values start at zero)."""
-    return torch.arange(k, device=device).expand(batch, slots, k).contiguous()
+    """`[B, N, K]` int32 columns `0..K-1` in each row (their values start at zero)."""
+    return torch.arange(k, dtype=torch.int32, device=device).expand(batch, slots, k).contiguous()
 
 
 class DNC(nn.Module):
@@ -135,9 +139,10 @@ class DNC(nn.Module):
         weighting and the precedence and `K` entries per link row (Graves et al. 2016, Methods).
       clip: the interface vector is clipped to `[-clip, clip]` (DeepMind's `clip_value`); None for
         no clipping.
-      fused: use the hand-written autograd Functions (`link.DenseLink`, `link.SparseDirectional`,
-        `addressing.EraseAndWrite`, `addressing.CosineSimilarity`; fused Numba kernels on the CPU),
-        which save less and run faster; False leaves every equation to autograd (the reference).
+      fused: use the hand-written autograd Functions (`addressing.UsageAllocation`,
+        `addressing.WeightedContent`, `addressing.EraseAndWrite`, `link.DenseLink` or
+        `link.SparseLink`; fused Numba kernels on the CPU), which save less and run faster; False
+        leaves every equation to autograd (the reference).
       stop_usage_gradient: no gradient through `w^w_{t-1}` in the usage (eq. 5, as DeepMind);
         False makes every step fully differentiable (used by the gradient checks).
 
@@ -199,7 +204,7 @@ class DNC(nn.Module):
             k = min(self.sparse_k, N)
             link, link_index = z(B, N, k), _initial_link_index(B, N, k, device)
         else:
-            link, link_index = z(B, N, N), torch.zeros(B, N, 0, dtype=torch.long, device=device)
+            link, link_index = z(B, N, N), torch.zeros(B, N, 0, dtype=torch.int32, device=device)
         return DNCState(
             h=z(B, H), c=z(B, H), r=z(B, R, W), memory=z(B, N, W), usage=z(B, N), precedence=z(B, N),
             write_weights=z(B, N), read_weights=z(B, R, N), link=link, link_index=link_index,
@@ -238,36 +243,57 @@ class DNC(nn.Module):
         if self.clip is not None:
             xi = xi.clamp(-self.clip, self.clip)
         io = self.split_interface(xi)
-        # 4-6. retention, usage, allocation
-        psi = A.retention(io["free_gates"], s.read_weights)
-        u = A.usage(s.usage, s.write_weights, psi, self.stop_usage_gradient)
-        alloc = A.allocation(u)
-        # 7. write weighting, content on the memory before the write
-        c_w = A.content_weighting(s.memory, io["write_key"], io["write_strength"], self.fused).squeeze(1)
-        ww = A.write_weighting(alloc, c_w, io["allocation_gate"], io["write_gate"])
+        fused = self.fused
+        g_w, g_a = io["write_gate"], io["allocation_gate"]
+        pi_b, pi_c, pi_f = io["read_modes"].unbind(-1)  # (B, R) each
+        if fused:
+            # 4-7. retention, usage and allocation in one Function; the write content weighting
+            # (on the memory before the write) comes scaled by its gate
+            u, alloc = A.usage_allocation(s.usage, s.write_weights, s.read_weights, io["free_gates"], g_w * g_a,
+                                          self.stop_usage_gradient)
+            content = A.weighted_content(s.memory, io["write_key"], io["write_strength"], g_w * (1.0 - g_a))
+            ww = alloc + content.squeeze(1)
+        else:
+            # 4-6. retention, usage, allocation
+            psi = A.retention(io["free_gates"], s.read_weights)
+            u = A.usage(s.usage, s.write_weights, psi, self.stop_usage_gradient)
+            alloc = A.allocation(u)
+            # 7. write weighting, content on the memory before the write
+            c_w = A.content_weighting(s.memory, io["write_key"], io["write_strength"]).squeeze(1)
+            ww = A.write_weighting(alloc, c_w, g_a, g_w)
         # 8. erase and write
-        erase_and_write = A.erase_and_write_ if in_place else A.fused_erase_and_write if self.fused \
+        erase_and_write = A.erase_and_write_ if in_place else A.fused_erase_and_write if fused \
             else A.erase_and_write
         memory = erase_and_write(s.memory, ww, io["erase"], io["write_vector"])
-        # 9, 11. link (with the previous precedence) and directional weightings
+        # 9, 11. link (with the previous precedence) and directional weightings; in the fused
+        # variants already mixed by the read modes (the directional part of eq. 12)
+        link_index = s.link_index
         if self.sparse_k:
             k = min(self.sparse_k, s.memory_slots)
-            link, link_index = Lk.sparse_link_update(s.link, s.link_index, ww, s.precedence, k)
-            fwd, bwd = Lk.sparse_directional_weights(link, link_index, s.read_weights, self.fused)
+            if fused:
+                link, link_index, directional = Lk.sparse_link(s.link, s.link_index, ww, s.precedence,
+                                                               s.read_weights, pi_b, pi_f, k)
+            else:
+                link, link_index = Lk.sparse_link_update(s.link, s.link_index, ww, s.precedence, k)
+                fwd, bwd = Lk.sparse_directional_weights(link, link_index, s.read_weights)
         else:
-            link_index = s.link_index
             if in_place:
                 link, fwd, bwd = Lk.dense_link_(s.link, ww, s.precedence, s.read_weights)
-            elif self.fused:
+            elif fused:
                 link, fwd, bwd = Lk.dense_link(s.link, ww, s.precedence, s.read_weights)
             else:
                 link = Lk.link_update(s.link, ww, s.precedence)
                 fwd, bwd = Lk.directional_weights(link, s.read_weights)
+            if fused:
+                directional = pi_b.unsqueeze(-1) * bwd + pi_f.unsqueeze(-1) * fwd
         # 10. precedence
         prec = A.precedence(s.precedence, ww)
         # 12. read weighting, content on the memory after the write
-        c_r = A.content_weighting(memory, io["read_keys"], io["read_strengths"], self.fused)
-        wr = A.read_weighting(bwd, c_r, fwd, io["read_modes"])
+        if fused:
+            wr = directional + A.weighted_content(memory, io["read_keys"], io["read_strengths"], pi_c)
+        else:
+            c_r = A.content_weighting(memory, io["read_keys"], io["read_strengths"])
+            wr = A.read_weighting(bwd, c_r, fwd, io["read_modes"])
         # 13. read vectors
         r = A.read(memory, wr)
         # 14. output

@@ -13,7 +13,9 @@ Three implementations of the same mathematics:
   tensors, so a sequence keeps one `[B, N, N]` per step) and recomputes the rest in backward.
 * `sparse_link_update` and `sparse_directional_weights`: the sparse link of Graves et al.
   (2016, Methods), stored as `K` (value, column) pairs per row, so the link costs `O(N K)` time
-  and memory per step instead of `O(N^2)`.
+  and memory per step instead of `O(N^2)`; and `SparseLink`, one hand-written autograd Function for
+  the sparse update, both directional weightings and their mix by the read modes, which saves only
+  the link before and after the step (again the neighbouring steps' own tensors).
 """
 
 from __future__ import annotations
@@ -153,6 +155,18 @@ if hasattr(os, "register_at_fork"):  # a forked child must not use the parent's 
     os.register_at_fork(after_in_child=_reset_pool)
 
 
+_INT32_INDEX = torch.__version__ >= (2, 8)
+"""Whether torch's gather and scatter take int32 indices (torch >= 2.8)."""
+
+
+def _as_index(index: torch.Tensor) -> torch.Tensor:
+    """`index` as torch's gather and scatter take it: int32 as it is on the CPU with torch >= 2.8,
+    else int64 (the state keeps its columns as int32; the Numba kernels take them as they are)."""
+    if index.dtype == torch.int64 or (index.dtype == torch.int32 and _INT32_INDEX and index.device.type == "cpu"):
+        return index
+    return index.long()
+
+
 def _use_kernels(t: torch.Tensor) -> bool:
     """Whether the fused Numba kernels can take `t` (CPU, float32 or float64, Numba importable)."""
     return _kernels is not None and t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
@@ -235,25 +249,54 @@ def sparse_link_update(
 
     Args:
       values: `[B, N, K]` link values.
-      index: `[B, N, K]` int64 column of each value.
+      index: `[B, N, K]` column of each value (int32, as the state keeps it, or int64).
       write_weights: `[B, N]` `w^w_t`.
       prev_precedence: `[B, N]` `p_{t-1}`.
       k: entries kept of `w^w` and `p` (at most `N`); the row capacity is `values.shape[-1]`.
 
     Returns:
-      `(values, index)` of `L_t`, shapes as the inputs.
+      `(values, index)` of `L_t`, shapes and dtypes as the inputs.
+    """
+    new_values, new_index, *_ = _sparse_update(values, _as_index(index), write_weights, prev_precedence, k)
+    return new_values, new_index.to(index.dtype)
+
+
+def sparse_directional_weights(
+    values: torch.Tensor, index: torch.Tensor, prev_read_weights: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sparse eq. 11: `f_t = L_t w^r_{t-1}` by a gather, `b_t = L_t^T w^r_{t-1}` by a scatter-add,
+    left to autograd (the reference; the fused step mixes them by the read modes inside `SparseLink`).
+
+    Args:
+      values: `[B, N, K]` link values.
+      index: `[B, N, K]` columns (int32 or int64).
+      prev_read_weights: `[B, R, N]` `w^r_{t-1}`.
+
+    Returns:
+      `(forward, backward)`, each `[B, R, N]`.
+    """
+    return _sparse_directional_torch(values, index, prev_read_weights)
+
+
+def _sparse_update(values, index, write_weights, prev_precedence, k):
+    """The operations of `sparse_link_update` (left to autograd there; `SparseLink` runs them
+    without it and writes their backward by hand).
+
+    `index` is as `_as_index` returns it. Returns `(values, index, rows, cols, keep)`: the new link,
+    the top-`k` slots of `w^w_t` and `p_{t-1}` (`[B, k]`) and the entries each written row keeps out
+    of its `C + k` candidates (`[B, k, C]`).
     """
     B, N, C = values.shape
     # 1. decay: (1 - w_i - w_j) at every stored (i, j)
     w_col = write_weights.gather(1, index.reshape(B, N * C)).view(B, N, C)
-    values = values * (1.0 - write_weights.unsqueeze(2) - w_col)
+    decayed = values * (1.0 - write_weights.unsqueeze(2) - w_col)
     # 2. the K x K block of new links
     w_top, rows = write_weights.topk(k, dim=1)  # (B, k)
     p_top, cols = prev_precedence.topk(k, dim=1)  # (B, k)
     row_index = rows.unsqueeze(2).expand(B, k, C)
-    old_v = values.gather(1, row_index)  # (B, k, C)
+    old_v = decayed.gather(1, row_index)  # (B, k, C)
     old_i = index.gather(1, row_index)  # (B, k, C)
-    new_i = cols.unsqueeze(1).expand(B, k, k)  # (B, k, k): columns of the new entries
+    new_i = cols.to(index.dtype).unsqueeze(1).expand(B, k, k)  # (B, k, k): columns of the new entries
     off_diagonal = (new_i != rows.unsqueeze(2)).to(values.dtype)
     new_v = w_top.unsqueeze(2) * p_top.unsqueeze(1) * off_diagonal  # w_i p_j, (B, k, k)
     # merge old entries that share a column with a new one into the new one
@@ -265,65 +308,154 @@ def sparse_link_update(
     score = torch.cat([old_v.detach().abs().masked_fill(merged, -1.0), new_v.detach().abs()], dim=2)
     # 3. keep the C largest of each written row and put the rows back at their slots
     keep = score.topk(C, dim=2).indices  # (B, k, C)
-    row_v = cand_v.gather(2, keep)
-    row_i = cand_i.gather(2, keep)
-    values = values.scatter(1, row_index, row_v)
-    index = index.scatter(1, row_index, row_i)
-    return values, index
+    values = decayed.scatter(1, row_index, cand_v.gather(2, keep))
+    index = index.scatter(1, row_index, cand_i.gather(2, keep))
+    return values, index, rows, cols, keep
 
 
-class SparseDirectional(torch.autograd.Function):
-    """`sparse_directional_weights` as one fused Numba pass each way (CPU), saving only its inputs
-    (the state's own link tensors and `w^r_{t-1}`)."""
+def _sparse_mix(values, index, wr, mode_b, mode_f):
+    """`mode_b b + mode_f f` with `f = L w^r`, `b = L^T w^r` for the sparse link, `[B, R, N]`, without
+    autograd (one Numba pass on the CPU)."""
+    if _use_kernels(values):
+        args = [t.contiguous() for t in (values, index, wr, mode_b, mode_f)]
+        out = torch.empty_like(args[2])
+        _run("sparse_mix_forward", *(t.numpy() for t in args), out.numpy())
+        return out
+    fwd, bwd = _sparse_directional_torch(values, index, wr)
+    return mode_b.unsqueeze(-1) * bwd + mode_f.unsqueeze(-1) * fwd
+
+
+def _sparse_directional_torch(values, index, wr):
+    """`(L w^r, L^T w^r)`, `[B, R, N]` each, by a gather and a scatter-add (differentiable by
+    autograd: `sparse_directional_weights` without the kernels)."""
+    B, N, C = values.shape
+    R = wr.shape[1]
+    wr_t = wr.transpose(1, 2)  # (B, N, R)
+    flat = _as_index(index).reshape(B, N * C, 1).expand(B, N * C, R)
+    at_col = wr_t.gather(1, flat).view(B, N, C, R)  # w^r at each entry's column
+    fwd = torch.einsum("bnc,bncr->brn", values, at_col)
+    src = (values.unsqueeze(3) * wr_t.unsqueeze(2)).reshape(B, N * C, R)  # L_ij w^r_i
+    bwd = torch.zeros_like(wr_t).scatter_add(1, flat, src)  # (B, N, R), summed at column j
+    return fwd, bwd.transpose(1, 2)
+
+
+def _sparse_mix_backward(values, index, wr, mode_b, mode_f, grad):
+    """Gradients of `_sparse_mix` with respect to `values`, `wr`, `mode_b` and `mode_f`."""
+    if _use_kernels(values):
+        args = [t.contiguous() for t in (values, index, wr, mode_b, mode_f, grad)]
+        outs = [torch.empty_like(args[0]), torch.empty_like(args[2]), torch.empty_like(args[3]),
+                torch.empty_like(args[4])]
+        _run("sparse_mix_backward", *(t.numpy() for t in args), *(o.numpy() for o in outs))
+        return tuple(outs)
+    fwd, bwd = _sparse_directional_torch(values, index, wr)
+    grad_mode_b, grad_mode_f = (grad * bwd).sum(-1), (grad * fwd).sum(-1)
+    B, N, C = values.shape
+    R = wr.shape[1]
+    gf_t = (mode_f.unsqueeze(-1) * grad).transpose(1, 2)  # (B, N, R): gradient at f
+    gb_t = (mode_b.unsqueeze(-1) * grad).transpose(1, 2)  # at b
+    wr_t = wr.transpose(1, 2)
+    flat = _as_index(index).reshape(B, N * C, 1).expand(B, N * C, R)
+    wr_col = wr_t.gather(1, flat).view(B, N, C, R)  # w^r_j at entry (i, j)
+    gb_col = gb_t.gather(1, flat).view(B, N, C, R)  # gB_j at entry (i, j)
+    # f_i = sum_c v_ic w_j, b_j += v_ic w_i
+    grad_values = (wr_col * gf_t.unsqueeze(2)).sum(3) + (gb_col * wr_t.unsqueeze(2)).sum(3)
+    src = (values.unsqueeze(3) * gf_t.unsqueeze(2)).reshape(B, N * C, R)  # gF_i v_ic, at column j
+    grad_wr = torch.zeros_like(wr_t).scatter_add_(1, flat, src)
+    grad_wr = grad_wr + (gb_col * values.unsqueeze(3)).sum(2)  # sum_c gB_j v_ic at row i
+    return grad_values, grad_wr.transpose(1, 2), grad_mode_b, grad_mode_f
+
+
+class SparseLink(torch.autograd.Function):
+    """The sparse link's step in one Function: `(V_{t-1}, I_{t-1}, w^w_t, p_{t-1}, w^r_{t-1},
+    pi_b, pi_f) -> (V_t, I_t, pi_b b_t + pi_f f_t)` (sparse eqs. 9 and 11, and the directional
+    part of eq. 12), with the same values as `sparse_link_update`, `sparse_directional_weights`
+    and the mix.
+
+    Saves the link's values and int32 columns before and after the step (each the neighbouring
+    step's own tensors, so a sequence keeps one `[B, N, K]` float and one int32 per step), the
+    state's `w^w_t`, `p_{t-1}` and `w^r_{t-1}`, the `[B, R]` read modes, and the step's choices
+    as int32: the top-`k` slots of `w^w_t` and `p_{t-1}` (`[B, k]`) and the entries each written
+    row keeps (`[B, k, C]`). `f_t` and `b_t` (needed only for the read modes' gradient) and the
+    decay are recomputed in backward; autograd would keep four more `[B, N, K]` tensors, int64
+    columns, `f_t`, `b_t` and a `[B, k, C, k]` mask.
+    """
 
     @staticmethod
-    def forward(ctx, values, index, prev_read_weights):
-        args = [t.detach().contiguous() for t in (values, index, prev_read_weights)]
-        fwd, bwd = torch.empty_like(args[2]), torch.empty_like(args[2])
-        _run("sparse_directional_forward", *(t.numpy() for t in args), fwd.numpy(), bwd.numpy())
-        ctx.save_for_backward(*args)
-        return fwd, bwd
+    def forward(ctx, values, index, write_weights, prev_precedence, prev_read_weights, mode_b, mode_f, k):
+        ctx.set_materialize_grads(False)
+        new_values, new_index, rows, cols, keep = _sparse_update(values, _as_index(index), write_weights,
+                                                                 prev_precedence, k)
+        new_index = new_index.to(index.dtype)
+        out = _sparse_mix(new_values, new_index, prev_read_weights, mode_b, mode_f)
+        ctx.mark_non_differentiable(new_index)
+        ctx.k = k
+        choices = torch.cat([rows, cols, keep.flatten(1)], dim=1).to(torch.int32)  # (B, 2k + k C)
+        ctx.save_for_backward(values, index, new_values, new_index, write_weights, prev_precedence,
+                              prev_read_weights, mode_b, mode_f, choices)
+        return new_values, new_index, out
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_fwd, grad_bwd):
-        values, index, wr = ctx.saved_tensors
-        gf = torch.zeros_like(wr) if grad_fwd is None else grad_fwd.contiguous()
-        gb = torch.zeros_like(wr) if grad_bwd is None else grad_bwd.contiguous()
-        grad_values, grad_wr = torch.empty_like(values), torch.empty_like(wr)
-        _run("sparse_directional_backward", values.numpy(), index.numpy(), wr.numpy(), gf.numpy(), gb.numpy(),
-             grad_values.numpy(), grad_wr.numpy())
-        return grad_values, None, grad_wr
+    def backward(ctx, grad_values, _grad_index, grad_out):
+        prev_values, prev_index, values, index, w, p, wr, mode_b, mode_f, choices = ctx.saved_tensors
+        grad_mode_b = grad_mode_f = grad_wr = None
+        if grad_out is not None:
+            grad_v, grad_wr, grad_mode_b, grad_mode_f = _sparse_mix_backward(values, index, wr, mode_b, mode_f,
+                                                                             grad_out)
+            grad_values = grad_v if grad_values is None else grad_values + grad_v
+        if grad_values is None:
+            return None, None, None, None, grad_wr, grad_mode_b, grad_mode_f, None
+        B, N, C = prev_values.shape
+        k = ctx.k
+        choices = choices.long()
+        rows, cols, keep = choices[:, :k], choices[:, k : 2 * k], choices[:, 2 * k :].view(B, k, C)
+        prev_index = _as_index(prev_index)
+        flat = prev_index.reshape(B, N * C)
+        decay = 1.0 - w.unsqueeze(2) - w.gather(1, flat).view(B, N, C)
+        row_index = rows.unsqueeze(2).expand(B, k, C)
+        match = (prev_index.gather(1, row_index).unsqueeze(3) == cols.view(B, 1, 1, k))  # (B, k, C, k)
+        # V_t = the decayed link with the written rows replaced by the kept candidates
+        grad_cand = grad_values.new_zeros(B, k, C + k).scatter_(2, keep, grad_values.gather(1, row_index))
+        grad_new = grad_cand[:, :, C:]  # (B, k, k)
+        grad_old = grad_cand[:, :, :C].masked_fill_(match.any(3), 0.0)
+        grad_old += (grad_new.unsqueeze(2) * match.to(w.dtype)).sum(3)  # merged into a new entry
+        grad_decayed = grad_values.scatter(1, row_index, grad_old)  # written rows: through old_v only
+        # new entries w_i p_j, off the diagonal
+        g_off = grad_new * (cols.unsqueeze(1) != rows.unsqueeze(2)).to(w.dtype)
+        grad_w_top = (g_off * p.gather(1, cols).unsqueeze(1)).sum(2)  # (B, k)
+        grad_p_top = (g_off * w.gather(1, rows).unsqueeze(2)).sum(1)  # (B, k)
+        # decay (1 - w_i - w_j) at every stored (i, j)
+        g_dv = grad_decayed * prev_values  # (B, N, C)
+        grad_w = torch.zeros_like(w).scatter_add_(1, flat, g_dv.view(B, N * C)).neg_()
+        grad_w.sub_(g_dv.sum(2)).scatter_add_(1, rows, grad_w_top)
+        grad_p = torch.zeros_like(p).scatter_(1, cols, grad_p_top)
+        return grad_decayed.mul_(decay), None, grad_w, grad_p, grad_wr, grad_mode_b, grad_mode_f, None
 
 
-def sparse_directional_weights(
-    values: torch.Tensor, index: torch.Tensor, prev_read_weights: torch.Tensor, fused: bool = True
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sparse eq. 11: `f_t = L_t w^r_{t-1}` by a gather, `b_t = L_t^T w^r_{t-1}` by a scatter-add.
+def sparse_link(
+    values: torch.Tensor,
+    index: torch.Tensor,
+    write_weights: torch.Tensor,
+    prev_precedence: torch.Tensor,
+    prev_read_weights: torch.Tensor,
+    mode_b: torch.Tensor,
+    mode_f: torch.Tensor,
+    k: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """`SparseLink.apply`: `(values [B, N, C], index [B, N, C], pi_b b_t + pi_f f_t [B, R, N])`.
 
-    Args:
-      values: `[B, N, K]` link values.
-      index: `[B, N, K]` int64 columns.
-      prev_read_weights: `[B, R, N]` `w^r_{t-1}`.
-      fused: use `SparseDirectional` where the Numba kernels apply (CPU); else torch operations.
-
-    Returns:
-      `(forward, backward)`, each `[B, R, N]`.
+    The same values as `values, index = sparse_link_update(values, index, write_weights,
+    prev_precedence, k)`, `f, b = sparse_directional_weights(values, index, prev_read_weights)` and
+    `mode_b[..., None] * b + mode_f[..., None] * f`, with `mode_b, mode_f [B, R]` the backward and
+    forward read modes.
     """
-    if fused and _use_kernels(values):
-        return SparseDirectional.apply(values, index, prev_read_weights)
-    B, N, C = values.shape
-    R = prev_read_weights.shape[1]
-    wr = prev_read_weights.transpose(1, 2)  # (B, N, R)
-    flat = index.reshape(B, N * C, 1).expand(B, N * C, R)
-    at_col = wr.gather(1, flat).view(B, N, C, R)  # w^r at each entry's column
-    forward = torch.einsum("bnc,bncr->brn", values, at_col)
-    src = (values.unsqueeze(3) * wr.unsqueeze(2)).reshape(B, N * C, R)  # L_ij w^r_i
-    backward = torch.zeros_like(wr).scatter_add(1, flat, src)  # (B, N, R), summed at column j
-    return forward, backward.transpose(1, 2)
+    if torch.is_grad_enabled():
+        return SparseLink.apply(values, index, write_weights, prev_precedence, prev_read_weights, mode_b, mode_f, k)
+    values, index = sparse_link_update(values, index, write_weights, prev_precedence, k)
+    return values, index, _sparse_mix(values, index, prev_read_weights, mode_b, mode_f)
 
 
 def sparse_to_dense(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """`[B, N, K]` values and columns -> the `[B, N, N]` dense link (for tests and plots)."""
     B, N, _ = values.shape
-    return torch.zeros(B, N, N, dtype=values.dtype, device=values.device).scatter_add(2, index, values)
+    return torch.zeros(B, N, N, dtype=values.dtype, device=values.device).scatter_add(2, _as_index(index), values)

@@ -53,7 +53,7 @@ def test_shapes_and_float32_default(kw):
                 write_weights=(B, N), read_weights=(B, R, N),
                 link=(B, N, K) if K else (B, N, N), link_index=(B, N, K) if K else (B, N, 0))
     assert {f: tuple(t.shape) for f, t in zip(s._fields, s, strict=True)} == want
-    assert s.link_index.dtype == torch.int64
+    assert s.link_index.dtype == torch.int32
     y1, s1 = model.step(torch.randn(B, X), s)
     assert y1.shape == (B, Y) and isinstance(s1, DNCState)
 
@@ -96,7 +96,7 @@ def test_detach_to_and_numpy_round_trip(tmp_path):
     d = s.detach()
     assert all(not t.requires_grad for t in d)
     s32 = s.to(torch.float32)
-    assert s32.memory.dtype == torch.float32 and s32.link_index.dtype == torch.int64
+    assert s32.memory.dtype == torch.float32 and s32.link_index.dtype == torch.int32
     assert s.to("cpu").memory.device.type == "cpu"
     path = tmp_path / "state.npz"
     np.savez_compressed(path, **s.to_numpy())
@@ -106,6 +106,13 @@ def test_detach_to_and_numpy_round_trip(tmp_path):
         assert torch.equal(a.detach(), b)
     with pytest.raises(KeyError, match="memory"):
         DNCState.from_numpy({k: v for k, v in s.to_numpy().items() if k != "memory"})
+    # a state saved when the columns were int64 loads with int32 columns and steps on the same
+    old = s.to_numpy()
+    old["link_index"] = old["link_index"].astype(np.int64)
+    back = DNCState.from_numpy(old)
+    assert back.link_index.dtype == torch.int32 and torch.equal(back.link_index, s.link_index)
+    x = inputs(2, 2, seed=3)
+    torch.testing.assert_close(model(x, back)[0], model(x, s.detach())[0], rtol=0, atol=0)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -175,8 +182,9 @@ def test_sparse_equals_dense_when_k_covers_every_slot():
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
 
 
-def test_fused_equals_autograd_reference_in_values_and_gradients():
-    fast, ref = make(), make(fused=False)
+@pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3), dict(stop_usage_gradient=False)])
+def test_fused_equals_autograd_reference_in_values_and_gradients(kw):
+    fast, ref = make(**kw), make(fused=False, **kw)
     x = inputs(8, 2)
     y_f, _ = fast(x)
     y_r, _ = ref(x)
@@ -335,8 +343,57 @@ def test_fused_without_kernels_equals_with_kernels(kw, monkeypatch):
     y_k, _ = model(x)
     g_k = torch.autograd.grad(y_k.pow(2).sum(), list(model.parameters()))
     monkeypatch.setattr(Lk, "_kernels", None)
+    monkeypatch.setattr(Lk, "_INT32_INDEX", False)  # CUDA's gathers and scatters get int64 indices
     y_t, _ = model(x)
     g_t = torch.autograd.grad(y_t.pow(2).sum(), list(model.parameters()))
     torch.testing.assert_close(y_t, y_k, rtol=0, atol=1e-12)
     for a, b in zip(g_t, g_k, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
+# -- activation memory ------------------------------------------------------------------------
+def _bench_saved_bytes():
+    """`saved_bytes` of bench/bench_dnc.py: the benchmark's own count."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "bench_dnc.py"
+    spec = importlib.util.spec_from_file_location("bench_dnc", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.saved_bytes
+
+
+def test_sparse_step_saves_at_most_its_budget_per_slot():
+    """The bytes autograd keeps per timestep, counted as the benchmark counts them, grow with the
+    memory size `N` by no more than what the sparse step needs per slot (float32 and int32 are
+    4 bytes; per sample, slot and step):
+
+    * the memory `M_t`: `W`;
+    * the link's values and int32 columns: `2 K`;
+    * the read weightings `w^r_t` and the read content's cosine similarity: `2 R`;
+    * seven vectors: the write content's similarity, the two memory norms (before and after the
+      write), `u_t`, the sort's int32 permutation, `w^w_t`, `p_t`: `7`;
+    * and once per sequence the initial (or final) state: `W + 2 K + R + 3`.
+
+    A small controller (`H = 3`) against `N = 64` and `128` slots makes the slots dominate. Before
+    `SparseLink`, `UsageAllocation` and `WeightedContent` the same count was 368 bytes per slot
+    and step (more than twice this budget: int64 columns, four more `[B, N, K]`, seven more
+    `[B, R, N]`, a dozen more `[B, N]`).
+    """
+    saved_bytes = _bench_saved_bytes()
+    T, B, K, W, R, Hc, Xc = 5, 2, 2, 4, 2, 3, 2
+
+    def per_step(n):
+        torch.manual_seed(0)
+        model = DNC(Xc, 2, hidden_size=Hc, memory_slots=n, memory_width=W, read_heads=R, sparse_k=K)
+        x = torch.randn(T, B, Xc)
+        nbytes, _ = saved_bytes(lambda: model(x)[0], model)
+        return nbytes / T
+
+    budget = 4 * B * ((W + 2 * K + 2 * R + 7) + (W + 2 * K + R + 3) / T)  # bytes per slot and step
+    small, large = per_step(64), per_step(128)
+    slope = (large - small) / 64
+    assert slope <= budget, (slope, budget)
+    assert slope >= 0.9 * budget  # the count sees the step's tensors (the budget is not loose)
+    assert large <= 1.1 * budget * 128  # what does not grow with N is small here

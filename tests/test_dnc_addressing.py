@@ -366,16 +366,12 @@ def test_sparse_link_rows_sum_to_at_most_one_and_diagonal_stays_zero(g):
         assert (L.diagonal(dim1=1, dim2=2).abs() < 1e-15).all()
 
 
-def test_sparse_directional_fused_matches_torch_and_gradcheck(g):
+def test_sparse_directional_weights_gradcheck_with_a_repeated_column(g):
     k = 4
     values = rand(g, B, N, k).requires_grad_()
     index = torch.stack([torch.randperm(N, generator=g)[:k] for _ in range(B * N)]).view(B, N, k)
     index[0, 0, 1] = index[0, 0, 0]  # a repeated column adds
     wr = simplex(g, B, R, N).requires_grad_()
-    fused = Lk.sparse_directional_weights(values, index, wr, fused=True)
-    plain = Lk.sparse_directional_weights(values, index, wr, fused=False)
-    for a, b in zip(fused, plain, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
     assert torch.autograd.gradcheck(lambda v, w: Lk.sparse_directional_weights(v, index, w), (values, wr))
     assert torch.autograd.gradcheck(lambda v, w: Lk.sparse_directional_weights(v, index, w)[1], (values, wr))
 
@@ -411,3 +407,156 @@ def test_torch_fallbacks_of_the_fused_functions(g, monkeypatch):
     index = torch.stack([torch.randperm(N, generator=g)[:3] for _ in range(B * N)]).view(B, N, 3)
     wr = simplex(g, B, R, N).requires_grad_()
     assert torch.autograd.gradcheck(lambda v, w: Lk.sparse_directional_weights(v, index, w), (values, wr))
+
+
+# -- the fused Functions of the DNC step ------------------------------------------------------
+def test_weighted_content_matches_and_gradcheck(g):
+    M, keys = randn(g, B, N, W), randn(g, B, R, W)
+    M[0, 2] = 0.0  # an empty slot
+    beta, scale = 1 + 3 * rand(g, B, R), rand(g, B, R)
+    inputs = tuple(t.requires_grad_() for t in (M, keys, beta, scale))
+    want = scale.unsqueeze(-1) * A.content_weighting(M, keys, beta)
+    torch.testing.assert_close(A.weighted_content(*inputs), want, rtol=0, atol=1e-12)
+    with torch.no_grad():  # the plain path without autograd gives the same values
+        torch.testing.assert_close(A.weighted_content(*inputs), want, rtol=0, atol=1e-12)
+    weight = randn(g, B, R, N)
+    for a, b in zip(torch.autograd.grad((A.weighted_content(*inputs) * weight).sum(), inputs),
+                    torch.autograd.grad((want * weight).sum(), inputs), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert torch.autograd.gradcheck(A.WeightedContent.apply, inputs)
+    # one key, as the write uses it
+    one = (M, keys[:, :1].detach().requires_grad_(), beta[:, :1].detach().requires_grad_(),
+           scale[:, :1].detach().requires_grad_())
+    assert torch.autograd.gradcheck(A.WeightedContent.apply, one)
+
+
+def usage_allocation_inputs(g, n):
+    u_prev = rand(g, B, n)
+    ww_prev = simplex(g, B, n)
+    wr_prev = simplex(g, B, R, n)
+    f = rand(g, B, R)
+    gate = rand(g, B, 1)
+    return u_prev, ww_prev, wr_prev, f, gate
+
+
+def usage_allocation_reference(u_prev, ww_prev, wr_prev, f, gate, stop_gradient=True):
+    u = A.usage(u_prev, ww_prev, A.retention(f, wr_prev), stop_gradient)
+    return u, gate * A.allocation(u)
+
+
+@pytest.mark.parametrize("n", [N, 13])
+def test_usage_allocation_matches_reference_and_gradcheck(g, n):
+    inputs = tuple(t.requires_grad_() for t in usage_allocation_inputs(g, n))
+    for stop in (True, False):
+        got = A.usage_allocation(*inputs, stop_gradient=stop)
+        want = usage_allocation_reference(*inputs, stop_gradient=stop)
+        for a, b in zip(got, want, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+        # gradients of a random functional of both outputs, against autograd's
+        weights = (randn(g, B, n), randn(g, B, n))
+        grads = [torch.autograd.grad(sum((o * w).sum() for o, w in zip(out, weights, strict=True)), inputs,
+                                     allow_unused=True) for out in (got, want)]
+        for a, b in zip(*grads, strict=True):
+            assert (a is None) == (b is None) == (stop and a is None)
+            if a is not None:
+                torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    with torch.no_grad():
+        for a, b in zip(A.usage_allocation(*inputs), usage_allocation_reference(*inputs), strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+
+    def fn(*args):
+        return A.UsageAllocation.apply(*args)
+
+    assert torch.autograd.gradcheck(fn, inputs)
+    assert torch.autograd.gradcheck(lambda *a: fn(*a)[0], inputs)  # only u_t used
+    assert torch.autograd.gradcheck(lambda *a: fn(*a)[1], inputs)  # only the allocation used
+    detached = (inputs[0], inputs[1].detach(), *inputs[2:])  # the usage's stop-gradient
+    assert torch.autograd.gradcheck(fn, detached)
+
+
+def test_usage_allocation_gradient_where_a_free_gate_frees_a_slot_fully(g):
+    """`1 - f_r w^r_r = 0` (a read head fully on a slot, its free gate at 1): the retention's
+    gradient is a product over the other heads, never a division by that zero."""
+    u_prev, ww_prev, wr_prev, f, gate = usage_allocation_inputs(g, N)
+    wr_prev[0, 1] = 0.0
+    wr_prev[0, 1, 3] = 1.0
+    f[0, 1] = 1.0
+    inputs = tuple(t.requires_grad_() for t in (u_prev, ww_prev, wr_prev, f, gate))
+    got = A.usage_allocation(*inputs, stop_gradient=False)
+    want = usage_allocation_reference(*inputs, stop_gradient=False)
+    assert got[0][0, 3].item() == 0.0
+    weights = (randn(g, B, N), randn(g, B, N))
+    ga, gb = (torch.autograd.grad(sum((o * w).sum() for o, w in zip(out, weights, strict=True)), inputs)
+              for out in (got, want))
+    for a, b in zip(ga, gb, strict=True):
+        assert torch.isfinite(a).all()
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert torch.autograd.gradcheck(A.UsageAllocation.apply, inputs)
+
+
+def sparse_link_inputs(g, n=13, k=3, index_dtype=torch.int32):
+    """A sparse link after a few steps of dense-ish writes (so that rows are full, entries get
+    evicted and new entries merge with stored ones), and the next step's inputs."""
+    values, index = torch.zeros(B, n, k), torch.arange(k, dtype=index_dtype).expand(B, n, k).contiguous()
+    p = torch.zeros(B, n)
+    for _ in range(6):
+        ww = simplex(g, B, n, total=0.9)
+        values, index = Lk.sparse_link_update(values, index, ww, p, k)
+        p = A.precedence(p, ww)
+    ww = simplex(g, B, n, total=0.9)
+    # make a written row hold a column that is also among the new ones (a merge)
+    rows, cols = ww.topk(k, dim=1).indices, p.topk(k, dim=1).indices
+    for b in range(B):
+        row, col = rows[b, 0], cols[b, 1] if cols[b, 1] != rows[b, 0] else cols[b, 2]
+        index[b, row, 0] = col
+    wr = simplex(g, B, R, n)
+    modes = torch.softmax(randn(g, B, R, 3), -1)
+    return values, index, ww, p, wr, modes[..., 0].contiguous(), modes[..., 2].contiguous(), k
+
+
+def sparse_link_reference(values, index, ww, p, wr, mode_b, mode_f, k):
+    values, index = Lk.sparse_link_update(values, index, ww, p, k)
+    fwd, bwd = Lk.sparse_directional_weights(values, index, wr)
+    return values, index, mode_b.unsqueeze(-1) * bwd + mode_f.unsqueeze(-1) * fwd
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+@pytest.mark.parametrize("index_dtype", [torch.int32, torch.int64])
+def test_sparse_link_function_matches_reference_and_gradcheck(g, kernels, index_dtype, monkeypatch):
+    if not kernels:  # the torch code CUDA runs: no Numba kernels, int64 indices for gather and scatter
+        monkeypatch.setattr(Lk, "_kernels", None)
+        monkeypatch.setattr(Lk, "_INT32_INDEX", False)
+    values, index, ww, p, wr, mode_b, mode_f, k = sparse_link_inputs(g, index_dtype=index_dtype)
+    diff = (values, ww, p, wr, mode_b, mode_f)
+    diff = tuple(t.requires_grad_() for t in diff)
+    values, ww, p, wr, mode_b, mode_f = diff
+
+    def fused(values, ww, p, wr, mode_b, mode_f):
+        return Lk.sparse_link(values, index, ww, p, wr, mode_b, mode_f, k)
+
+    def reference(values, ww, p, wr, mode_b, mode_f):
+        return sparse_link_reference(values, index, ww, p, wr, mode_b, mode_f, k)
+
+    got, want = fused(*diff), reference(*diff)
+    assert got[1].dtype == index_dtype and torch.equal(got[1], want[1])
+    torch.testing.assert_close(got[0], want[0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(got[2], want[2], rtol=0, atol=1e-12)
+    with torch.no_grad():
+        plain = fused(*diff)
+    assert torch.equal(plain[1], want[1])
+    torch.testing.assert_close(plain[2], want[2], rtol=0, atol=1e-12)
+    # the state has full rows and a merge at this step, so every path of the backward runs
+    assert (values != 0).all(-1).any()
+    weights = (randn(g, *got[0].shape), randn(g, *got[2].shape))
+    grads = [torch.autograd.grad(sum((o * w).sum() for o, w in zip((out[0], out[2]), weights, strict=True)), diff)
+             for out in (got, want)]
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+    def fused_diff(*args):
+        v, _, out = fused(*args)
+        return v, out
+
+    assert torch.autograd.gradcheck(fused_diff, diff)
+    assert torch.autograd.gradcheck(lambda *a: fused(*a)[0], diff)  # only the link used
+    assert torch.autograd.gradcheck(lambda *a: fused(*a)[2], diff)  # only the read part used
