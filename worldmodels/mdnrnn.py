@@ -55,8 +55,8 @@ class LSTMCore(nn.Module):
         zeros = torch.zeros(batch, self.hidden_size, device=device or weight.device, dtype=weight.dtype)
         return LSTMState(zeros, zeros.clone())
 
-    def forward(self, x: torch.Tensor, state: LSTMState) -> tuple[torch.Tensor, LSTMState]:
-        """`x` (T, B, X) -> features (T, B, H), new state."""
+    def forward(self, x: torch.Tensor, state: LSTMState, in_place: bool = False) -> tuple[torch.Tensor, LSTMState]:
+        """`x` (T, B, X) -> features (T, B, H), new state (`in_place` is the DNC's; an LSTM state is small)."""
         if x.shape[0] == 1:  # one step: nn.LSTM's sequence kernel costs ~1 ms of set-up per call on CPU
             h, c = self.cell(x[0], state)
             return h.unsqueeze(0), LSTMState(h, c)
@@ -133,9 +133,7 @@ class MDNRNN(nn.Module):
         (no autograd): the DNC overwrites the passed state's memory and link (see `DNC.forward`)."""
         if state is None:
             state = self.initial_state(z.shape[1], z.device)
-        x = torch.cat([z, a], dim=-1)
-        features, state = self.core(x, state, in_place) if in_place and self.model_type == "dnc" else \
-            self.core(x, state)  # (T, B, H)
+        features, state = self.core(torch.cat([z, a], dim=-1), state, in_place)  # (T, B, H)
         return Prediction(self.mdn(features) if self.mdn is not None else None,
                           self.linear(features) if self.linear is not None else None,
                           self.done(features).squeeze(-1) if self.done is not None else None), state
