@@ -37,6 +37,24 @@ def report_errors(main: F) -> F:
         except KeyboardInterrupt:
             print("\ninterrupted: completed artefacts are kept; rerun the same command to resume",
                   file=sys.stderr)
-            sys.exit(EXIT_INTERRUPTED)
+            _exit_now(EXIT_INTERRUPTED)
 
     return wrapper  # type: ignore[return-value]
+
+
+def _exit_now(code: int) -> None:
+    """Exit after Ctrl-C without the interpreter's shutdown, which joins a process pool's threads and
+    queues and can hang once its workers were terminated mid-task (seen about once in eight Ctrl-Cs).
+    Every `with` block has closed by now and artefacts are atomic; the in-process engines' cleanups
+    and any child still alive are seen to here."""
+    import multiprocessing
+    import os
+
+    from worldmodels.executors import run_cleanups
+
+    run_cleanups()
+    for child in multiprocessing.active_children():
+        child.terminate()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

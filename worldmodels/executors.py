@@ -55,18 +55,18 @@ def at_exit(cleanup: Callable[[], None]) -> None:
     outlives a worker that dies without closing it.
     """
     if not _CLEANUPS:
-        atexit.register(_run_cleanups)
+        atexit.register(run_cleanups)
     _CLEANUPS.append(cleanup)
 
 
-def _run_cleanups() -> None:
+def run_cleanups() -> None:
     while _CLEANUPS:
         with contextlib.suppress(Exception):
             _CLEANUPS.pop()()
 
 
 def _on_terminate(signum, frame) -> None:
-    _run_cleanups()
+    run_cleanups()
     os._exit(128 + signum)
 
 
