@@ -30,6 +30,7 @@ def _link_forward(prev_link, w, p, wr, link, fwd, bwd):  # pragma: no cover - co
     """
     B, N, _ = prev_link.shape
     R = wr.shape[1]
+    one, zero = link.dtype.type(1.0), link.dtype.type(0.0)  # typed: a bare 1.0 is float64 in Numba
     for b in prange(B):
         row = np.empty(N, dtype=link.dtype)
         for r in range(R):
@@ -37,13 +38,13 @@ def _link_forward(prev_link, w, p, wr, link, fwd, bwd):  # pragma: no cover - co
                 bwd[b, r, j] = 0.0
         for i in range(N):
             wi = w[b, i]
-            one_minus_wi = 1.0 - wi
+            one_minus_wi = one - wi
             prow = prev_link[b, i]
             for j in range(N):
                 row[j] = (one_minus_wi - w[b, j]) * prow[j] + wi * p[b, j]
             row[i] = 0.0
             for r in range(R):
-                acc = 0.0
+                acc = zero
                 wri = wr[b, r, i]
                 for j in range(N):
                     acc += row[j] * wr[b, r, j]
@@ -65,6 +66,7 @@ def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad
     """
     B, N, _ = prev_link.shape
     R = wr.shape[1]
+    one, zero = prev_link.dtype.type(1.0), prev_link.dtype.type(0.0)
     for b in prange(B):
         g = np.empty(N, dtype=prev_link.dtype)
         lrow = np.empty(N, dtype=prev_link.dtype)
@@ -76,7 +78,7 @@ def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad
                 grad_wr[b, r, j] = 0.0
         for i in range(N):
             wi = w[b, i]
-            one_minus_wi = 1.0 - wi
+            one_minus_wi = one - wi
             prow = prev_link[b, i]
             if has_grad_link:
                 for j in range(N):
@@ -94,7 +96,7 @@ def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad
                 lrow[j] = (one_minus_wi - w[b, j]) * prow[j] + wi * p[b, j]
             lrow[i] = 0.0
             out = grad_prev_link[b, i]
-            acc_w = 0.0
+            acc_w = zero
             for j in range(N):
                 gj = g[j]
                 out[j] = gj * (one_minus_wi - w[b, j])
@@ -104,7 +106,7 @@ def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad
             grad_w[b, i] += acc_w
             for r in range(R):
                 gfi = grad_fwd[b, r, i]
-                acc = 0.0
+                acc = zero
                 for j in range(N):
                     grad_wr[b, r, j] += gfi * lrow[j]
                     acc += grad_bwd[b, r, j] * lrow[j]
@@ -133,6 +135,7 @@ def _erase_write_backward(memory, w, erase, vector, grad, grad_memory, grad_w, g
     """Gradients of `erase_write_forward`: `dM = g (1 - w e^T)`, `dw_i = sum_k g_ik (v_k - e_k M_ik)`,
     `de_k = -sum_i g_ik w_i M_ik`, `dv_k = sum_i g_ik w_i`."""
     B, N, W = memory.shape
+    one, zero = memory.dtype.type(1.0), memory.dtype.type(0.0)
     for b in prange(B):
         e = erase[b]
         v = vector[b]
@@ -146,10 +149,10 @@ def _erase_write_backward(memory, w, erase, vector, grad, grad_memory, grad_w, g
             m = memory[b, i]
             g = grad[b, i]
             gm = grad_memory[b, i]
-            acc = 0.0
+            acc = zero
             for k in range(W):
                 gk = g[k]
-                gm[k] = gk * (1.0 - wi * e[k])
+                gm[k] = gk * (one - wi * e[k])
                 acc += gk * (v[k] - e[k] * m[k])
                 ge[k] -= gk * wi * m[k]
                 gv[k] += gk * wi
@@ -161,6 +164,7 @@ def _sparse_mix_forward(values, index, wr, mode_b, mode_f, out):  # pragma: no c
     [B, N, K]`; `wr, out [B, R, N]`, `mode_b, mode_f [B, R]` (out overwritten)."""
     B, N, C = values.shape
     R = wr.shape[1]
+    zero = values.dtype.type(0.0)
     for b in prange(B):
         v = values[b]
         idx = index[b]
@@ -172,7 +176,7 @@ def _sparse_mix_forward(values, index, wr, mode_b, mode_f, out):  # pragma: no c
             for j in range(N):
                 o[j] = 0.0
             for i in range(N):
-                acc = 0.0
+                acc = zero
                 wi = w[i] * mb
                 for c in range(C):
                     j = idx[i, c]
@@ -187,6 +191,7 @@ def _sparse_mix_backward(values, index, wr, mode_b, mode_f, grad, grad_values, g
     in one pass (the directional weightings the modes' gradient needs are summed on the way)."""
     B, N, C = values.shape
     R = wr.shape[1]
+    zero = values.dtype.type(0.0)
     for b in prange(B):
         v = values[b]
         idx = index[b]
@@ -202,13 +207,13 @@ def _sparse_mix_backward(values, index, wr, mode_b, mode_f, grad, grad_values, g
             mf = mode_f[b, r]
             for j in range(N):
                 gw[j] = 0.0
-            sum_b = 0.0
-            sum_f = 0.0
+            sum_b = zero
+            sum_f = zero
             for i in range(N):
                 gfi = mf * g[i]
                 wi = w[i]
-                acc_f = 0.0
-                acc_b = 0.0
+                acc_f = zero
+                acc_b = zero
                 for c in range(C):
                     j = idx[i, c]
                     vic = v[i, c]

@@ -317,7 +317,8 @@ def test_in_place_steps_give_the_same_values_and_reuse_the_buffers(kw, kernels, 
     with torch.no_grad():
         y_ref, s_ref = model(x)
         state = model.initial_state(3, dtype=torch.float64)
-        memory, link = state.memory.data_ptr(), state.link.data_ptr()
+        first_link = state.link  # held, so that a rebuilt link cannot land in its freed block
+        memory, link = state.memory.data_ptr(), first_link.data_ptr()
         ys = []
         for t in range(5):
             y, state = model.step(x[t], state, in_place=True)
