@@ -232,6 +232,7 @@ class DNC(nn.Module):
 
     # -- one step -------------------------------------------------------------------------------
     def _step(self, x: torch.Tensor, s: DNCState, in_place: bool = False) -> tuple[torch.Tensor, DNCState]:
+        """Equations 1-13 for one step: `([h_t ; flatten(r_t)] [B, H + R W], state)`."""
         B = x.shape[0]
         if in_place and torch.is_grad_enabled():
             raise ValueError("DNC: in_place=True overwrites the state, which autograd needs; "
@@ -296,16 +297,16 @@ class DNC(nn.Module):
             wr = A.read_weighting(bwd, c_r, fwd, io["read_modes"])
         # 13. read vectors
         r = A.read(memory, wr)
-        # 14. output
-        y = self.output(torch.cat([h, r.reshape(B, -1)], dim=-1))
-        return y, DNCState(h, c, r, memory, u, prec, ww, wr, link, link_index)
+        # 14. the output layer's input [h_t ; flatten(r_t)] (the layer itself runs in step/forward)
+        return torch.cat([h, r.reshape(B, -1)], dim=-1), DNCState(h, c, r, memory, u, prec, ww, wr, link, link_index)
 
     def step(self, x: torch.Tensor, state: DNCState | None = None,
              in_place: bool = False) -> tuple[torch.Tensor, DNCState]:
         """One step: `x [B, X] -> y [B, Y]`; the same computation as one step of `forward`."""
         if state is None:
             state = self.initial_state(x.shape[0], device=x.device, dtype=x.dtype)
-        return self._step(x, state, in_place)
+        features, state = self._step(x, state, in_place)
+        return self.output(features), state
 
     def forward(self, x: torch.Tensor, state: DNCState | None = None,
                 in_place: bool = False) -> tuple[torch.Tensor, DNCState]:
@@ -321,8 +322,9 @@ class DNC(nn.Module):
             raise ValueError(f"DNC input must be [T, B, {self.input_size}], got {tuple(x.shape)}")
         if state is None:
             state = self.initial_state(x.shape[1], device=x.device, dtype=x.dtype)
-        ys = []
+        features = []
         for x_t in x.unbind(0):
-            y, state = self._step(x_t, state, in_place)
-            ys.append(y)
-        return torch.stack(ys, 0), state
+            f, state = self._step(x_t, state, in_place)
+            features.append(f)
+        # 14. one output product for the whole sequence (it is outside the recurrence)
+        return self.output(torch.stack(features, 0)), state
