@@ -183,6 +183,49 @@ def test_a_game_cut_by_the_curriculum_is_undecided(stand_ins):
     assert (result.outcome, result.reward, result.steps) == (TIE, 0.0, 3)
 
 
+def test_survival_is_the_share_of_steps_each_member_outlived(stand_ins, monkeypatch):
+    """`GameResult.survival`, counted here from the game's own `alive` lists after every step."""
+    vision, model = stand_ins
+    setup = trial_setup(0, 4, 10, 0, 7)
+    alive_after = []
+    real_step = PommeTeamCompetition.step
+
+    def step(env, actions):
+        out = real_step(env, actions)
+        alive_after.append([a.alive for a in env.game.agents])
+        return out
+
+    monkeypatch.setattr(PommeTeamCompetition, "step", step)
+    shares = []
+    for seed in range(4):
+        alive_after.clear()
+        result = play_team_game(PommeTeamCompetition(), vision, model, job(random_pair(seed), setup, cap=150))
+        expected = np.mean([[alive[slot] for slot in setup.team_slots] for alive in alive_after])
+        assert len(alive_after) == result.steps and result.survival == pytest.approx(expected)
+        shares.append(result.survival)
+    assert 0.0 <= min(shares) < max(shares) <= 1.0  # the pairs' games differ
+
+
+def test_wins_plus_survival_orders_equal_wins_by_survival_only(monkeypatch):
+    games = {0: [(WIN, 0.2), (LOSS, 0.1)], 1: [(WIN, 0.9), (LOSS, 0.8)], 2: [(LOSS, 1.0), (TIE, 1.0)],
+             3: [(WIN, 0.0), (WIN, 0.0)]}  # pair -> (outcome, survival) per trial
+
+    def play(executor, jobs):
+        return [GameResult(games[int(j.team[0, 0])][t % 2][0], 0.0, 10, 0.0, None, games[int(j.team[0, 0])][t % 2][1])
+                for t, j in enumerate(jobs)]
+
+    monkeypatch.setattr(team_stages, "play_games", play)
+    pairs = np.zeros((4, 2, 3))
+    pairs[:, 0, 0] = np.arange(4)
+    fitness = {}
+    for name in ("wins", "wins+survival"):
+        settings = resolve("controller", [*SMOKE, "--trials", "2", "--pair_fitness", name, "--opponent", "simple"])
+        fitness[name] = team_stages.pair_fitness(settings, None, ("v", "m"), shape(), pairs, pairs[0], 0, None)
+    assert fitness["wins"].tolist() == [1, 1, 0, 2]  # Table 4.12
+    assert fitness["wins+survival"] == pytest.approx([1 + 0.5 * 0.15, 1 + 0.5 * 0.85, 0.5, 2.0])
+    assert np.argsort(fitness["wins+survival"]).tolist() == [2, 0, 1, 3]  # a win outranks any survival
+
+
 def test_a_model_with_one_hot_actions_is_fed_one_hot():
     class Model:
         action_dim = 6
@@ -360,6 +403,9 @@ def test_the_tags_follow_table_4_12():
     quick = resolve("controller", ["--tag", "ptc-quick/vision-ae/mdn-lstm-simpleagent"])
     assert quick.opponent == "simple" and quick.model_from == "ptc-quick-vision-ae-mdn-lstm"
     assert quick.curriculum == (50, 25) and quick.controller_inputs == "s,h,c"
+    assert (pair.pair_fitness, simple.pair_fitness, quick.pair_fitness) == ("wins", "wins", "wins+survival")
+    assert quick.max_episode_steps == 300 and resolve("test", ["--tag", "ptc-quick/vision-ae/mdn-lstm-simpleagent"]
+                                                      ).max_episode_steps is None  # the test plays whole games
 
 
 # ---------------------------------------------------------------- real files, worker processes

@@ -193,6 +193,9 @@ class ControllerSettings(CommonSettings):
                                  minimum=1)
     opponent: str = setting("self-play", "Pommerman opponents: self-play (a frozen copy) or simple "
                             "(SimpleAgents)", "thesis 3.1.4.3", choices=("self-play", "simple"))
+    pair_fitness: str = setting("wins", "Pommerman pair's fitness: wins (over the trials), or wins+survival "
+                                "(equal wins ordered by how long the members stayed alive)", "Table 4.12",
+                                choices=("wins", "wins+survival"))
     self_play_interval: int = setting(10, "refresh the frozen self-play copy every N generations",
                                       "Table 4.12", minimum=1)
     straggler_timeout: float | None = setting(None, "give an evaluation still running at the tail of a "

@@ -94,6 +94,7 @@ class GameResult:
     steps: int
     seconds: float
     frames: np.ndarray | None = None  # (T+1, H, W, 3) uint8 when recorded
+    survival: float = 0.0  # the share of the game's steps after which a member was alive, over both members
 
 
 def state_latents(vision, states: torch.Tensor) -> torch.Tensor:
@@ -141,6 +142,7 @@ def play_team_game(env, vision, model, job: TeamJob) -> GameResult:
     observations, _ = env.reset(seed=setup.env_seed)
     frames = [env.render()] if job.record else None
     reward, steps, infos = 0.0, 0, None
+    alive_steps = 0  # summed over the team's two members
     while env.agents and (job.cap is None or steps < job.cap):
         s = torch.as_tensor(np.stack([flatten_observation(observations[names[i]], np.float32) for i in slots]))
         z = state_latents(vision, s)  # (k, z)
@@ -153,13 +155,15 @@ def play_team_game(env, vision, model, job: TeamJob) -> GameResult:
         observations, rewards, _, _, infos = env.step(actions)
         reward += float(rewards[names[setup.team_slots[0]]])
         steps += 1
+        alive = observations[names[setup.team_slots[0]]]["alive"]  # ids 10 + i of the living agents
+        alive_steps += sum(10 + slot in alive for slot in setup.team_slots)
         if job.record:
             frames.append(env.render())
     outcome = TIE
     if infos is not None and infos[names[0]]["result"] == Result.Win:
         outcome = WIN if setup.team_slots[0] in infos[names[0]]["winners"] else LOSS
     return GameResult(outcome, reward, steps, time.perf_counter() - start,
-                      np.stack(frames) if job.record else None)
+                      np.stack(frames) if job.record else None, alive_steps / (MEMBERS * max(steps, 1)))
 
 
 def load_agent_models(vision_path: str, model_path: str):

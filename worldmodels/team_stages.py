@@ -60,6 +60,7 @@ GAME_STEPS = 800  # the game's own time-out (a tie), envs.GAMES
 # seeding.TEST (0-1 are test.py's).
 X0, CMA_RNG, TRIAL, EVAL, SAMPLE = 8, 9, 10, 11, 12
 TEST_GAME, RANDOM_PAIR = 2, 3
+SURVIVAL_WEIGHT = 0.5  # --pair_fitness wins+survival: at most half a win, so it only orders equal wins
 COLUMNS = ["generation", "mean", "best", "worst", "std", "sigma_0", "sigma_1", "max_timesteps",
            "opponent_generation", "eval_win_rate", "eval_tie_rate", "eval_loss_rate", "seconds"]
 
@@ -79,15 +80,24 @@ def shape_for(weights_type: int, inputs: str | None, paths: tuple[str, str]):
 
 def pair_fitness(settings, executor, paths, shape, pairs: np.ndarray, opponent: np.ndarray, generation: int,
                  cap: int | None) -> np.ndarray:
-    """Wins of each pair (lambda,) over --trials games; `pairs` (lambda, 2, n). Game t is the same
-    for every pair of a generation (its board, sides, corners and SimpleAgents)."""
+    """The fitness of each pair (lambda,) over --trials games; `pairs` (lambda, 2, n). Game t is the
+    same for every pair of a generation (its board, sides, corners and SimpleAgents).
+
+    `--pair_fitness wins`: the number of wins (Table 4.12). `wins+survival`: the wins plus half the
+    mean share of the steps its members stayed alive (`GameResult.survival`), which orders pairs of
+    equal wins (in [0, 0.5], so one more win always ranks higher)."""
     setups = [trial_setup(settings.seed, seeding.CONTROLLER, TRIAL, generation, t) for t in range(settings.trials)]
     frozen = opponent.astype(np.float32) if settings.opponent == "self-play" else None
     jobs = [TeamJob(*paths, shape, pair.astype(np.float32), setup, settings.opponent, frozen, cap,
                     settings.max_episode_steps or GAME_STEPS)
             for pair in pairs for setup in setups]  # pair-major: pair i's trials are jobs i*trials..
-    outcomes = np.array([r.outcome for r in play_games(executor, jobs)]).reshape(len(pairs), settings.trials)
-    return (outcomes == WIN).sum(1).astype(np.float64)  # Table 4.12: the number of wins
+    results = play_games(executor, jobs)
+    outcomes = np.array([r.outcome for r in results]).reshape(len(pairs), settings.trials)
+    wins = (outcomes == WIN).sum(1).astype(np.float64)  # Table 4.12: the number of wins
+    if settings.pair_fitness == "wins":
+        return wins
+    survival = np.array([r.survival for r in results]).reshape(len(pairs), settings.trials)
+    return wins + SURVIVAL_WEIGHT * survival.mean(1)
 
 
 def evaluate_pair(settings, executor, paths, shape, means: np.ndarray, generation: int) -> dict:
