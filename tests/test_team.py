@@ -402,7 +402,7 @@ def test_the_tags_follow_table_4_12():
         assert name in tags.names()
     quick = resolve("controller", ["--tag", "ptc-quick/vision-ae/mdn-lstm-simpleagent"])
     assert quick.opponent == "simple" and quick.model_from == "ptc-quick-vision-ae-mdn-lstm"
-    assert quick.curriculum == (50, 25) and quick.controller_inputs == "s,h,c"
+    assert quick.curriculum == (300, 25) and quick.controller_inputs == "s,h,c"
     assert (pair.pair_fitness, simple.pair_fitness, quick.pair_fitness) == ("wins", "wins", "wins+survival")
     assert quick.max_episode_steps == 300 and resolve("test", ["--tag", "ptc-quick/vision-ae/mdn-lstm-simpleagent"]
                                                       ).max_episode_steps is None  # the test plays whole games
