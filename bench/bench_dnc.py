@@ -1,7 +1,8 @@
 """Benchmark the DNC: forward+backward time and activation memory per timestep (issue 3).
 
 Configurations: B = 1 and 32 with N = 256, W = 64, R = 4, hidden 256 (the thesis's sizes), the
-dense link and the sparse link with K = 8, and N = 1024 dense and sparse. Every figure is compared
+dense link and the sparse link with K = 8, each also with the memory kept every
+`--memory_checkpoint` steps only, and N = 1024 dense and sparse. Every figure is compared
 with a baseline run in the same process: `reference_forward` below, a straightforward batched
 DNC written from the equations and left to autograd (it shares the `DNC`'s weights, and its
 outputs are checked against the `DNC`'s before anything is timed).
@@ -14,8 +15,8 @@ outputs are checked against the `DNC`'s before anything is timed).
 Time: the best (minimum) of `--repeats` forward+backward passes over `--steps` timesteps,
 divided by the timesteps, after one warm-up pass (which also compiles the Numba kernels).
 Activation memory: the bytes of the distinct tensor storages autograd keeps for backward
-(counted with `torch.autograd.graph.saved_tensors_hooks`), divided by the timesteps; on CUDA also
-the peak allocated memory. The counts do not depend on the machine or its load (`--memory_only`
+(counted with `dnc.perf.count_saved`, which also sees what a memory checkpoint's tape holds),
+divided by the timesteps; on CUDA also the peak allocated memory. The counts do not depend on the machine or its load (`--memory_only`
 prints them without timing anything).
 """
 
@@ -33,7 +34,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from dnc import DNC  # noqa: E402
-from dnc.perf import tune_allocator  # noqa: E402
+from dnc.perf import count_saved, tune_allocator  # noqa: E402
 
 EPS = 1e-6
 
@@ -83,21 +84,9 @@ def reference_forward(model: DNC, x: torch.Tensor) -> torch.Tensor:
 def saved_bytes(run, model) -> int:
     """Bytes of the distinct storages autograd saves while `run()` builds its graph (the model's
     parameters, which backward also keeps, are not activations and are left out)."""
-    params = {p.untyped_storage().data_ptr() for p in model.parameters()}
-    seen: dict[int, int] = {}
-
-    def pack(t):
-        try:
-            st = t.untyped_storage()
-            if st.data_ptr() not in params:
-                seen.setdefault(st.data_ptr(), st.nbytes())
-        except RuntimeError:
-            pass
-        return t
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+    with count_saved(exclude=list(model.parameters())) as counted:
         out = run()
-    return sum(seen.values()), out
+    return counted.nbytes, out
 
 
 def measure(name, model, forward, B, T, X, repeats, device, timed=True):
@@ -138,6 +127,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=16, help="timesteps per pass")
     ap.add_argument("--repeats", type=int, default=3, help="timed passes; the best is reported")
     ap.add_argument("--quick", action="store_true", help="B = 32 only, 2 repeats")
+    ap.add_argument("--memory_checkpoint", type=int, default=8,
+                    help="the spacing S of the configurations that keep the memory every S steps only")
     ap.add_argument("--gpu", action="store_true", help="run on CUDA (when available)")
     ap.add_argument("--no_tune_allocator", action="store_true", help="leave glibc malloc as it is")
     ap.add_argument("--memory_only", action="store_true",
@@ -172,10 +163,13 @@ def main(argv=None) -> int:
     def run(name, model, forward, B):
         rows.append(measure(name, model, forward, B, T, X, repeats, device, timed))
 
+    S = a.memory_checkpoint
     for B in batches:
         run("N=256 reference (autograd)", build(256), reference_forward, B)
         run("N=256 dense (fused)", build(256), dnc_forward, B)
         run("N=256 sparse K=8", build(256, sparse_k=8), dnc_forward, B)
+        run(f"N=256 dense, checkpoint {S}", build(256, memory_checkpoint=S), dnc_forward, B)
+        run(f"N=256 sparse K=8, checkpoint {S}", build(256, sparse_k=8, memory_checkpoint=S), dnc_forward, B)
     for B in batches:
         run("N=1024 dense (fused)", build(1024), dnc_forward, B)
         run("N=1024 sparse K=8", build(1024, sparse_k=8), dnc_forward, B)
@@ -200,18 +194,26 @@ def main(argv=None) -> int:
         return next(r for r in rows if r["name"] == name and r["B"] == B)
 
     def faster(a, b):
-        return f"{a['ms'] / b['ms']:.2f}x faster, " if timed else ""
+        if not timed:
+            return ""
+        ratio = a["ms"] / b["ms"]
+        return f"{ratio:.2f}x faster, " if ratio >= 1 else f"{1 / ratio:.2f}x slower, "
 
     print("\nratios (same process, same machine):")
     for B in batches:
         ref, dense = get("N=256 reference (autograd)", B), get("N=256 dense (fused)", B)
         sparse = get("N=256 sparse K=8", B)
         d4, s4 = get("N=1024 dense (fused)", B), get("N=1024 sparse K=8", B)
+        dense_c, sparse_c = get(f"N=256 dense, checkpoint {S}", B), get(f"N=256 sparse K=8, checkpoint {S}", B)
         for label, slow, fast in (("dense fused vs reference", ref, dense), ("N=256  sparse vs dense", dense, sparse),
+                                  (f"N=256  dense, checkpoint {S} vs dense", dense, dense_c),
+                                  (f"N=256  sparse, checkpoint {S} vs sparse", sparse, sparse_c),
+                                  (f"N=256  sparse vs dense, both checkpoint {S}", dense_c, sparse_c),
                                   ("N=1024 sparse vs dense", d4, s4)):
             print(f"  B={B:2d}: {label}: {faster(slow, fast)}{fast['mib'] / slow['mib']:.3f}x the memory")
     dense32, d4, s4 = get("N=256 dense (fused)", 32), get("N=1024 dense (fused)", 32), get("N=1024 sparse K=8", 32)
     s256 = get("N=256 sparse K=8", 32)
+    d256c, s256c = get(f"N=256 dense, checkpoint {S}", 32), get(f"N=256 sparse K=8, checkpoint {S}", 32)
     print("\ntargets (issue 3, 2 CPU cores):")
     def verdict(ok):
         return "met" if ok else "NOT met"
@@ -220,7 +222,7 @@ def main(argv=None) -> int:
         print(f"  <= 10 ms/step at B=32 dense:           {dense32['ms']:.2f} ms  {verdict(dense32['ms'] <= 10)}")
         speedup = d4["ms"] / s4["ms"]
         print(f"  sparse >= 3x faster at N=1024 (B=32):  {speedup:.2f}x  {verdict(speedup >= 3)}")
-    for label, s, d in (("N=1024", s4, d4), ("N=256", s256, dense32)):
+    for label, s, d in (("N=1024", s4, d4), ("N=256", s256, dense32), (f"N=256, both checkpoint {S}", s256c, d256c)):
         ratio = s["mib"] / d["mib"]
         print(f"  sparse memory <= 1/4 dense ({label}):   {ratio:.3f}  {verdict(ratio <= 0.25)}")
     return 0

@@ -11,6 +11,7 @@ erase and write (8), link (9), precedence (10), directional weightings (11), rea
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from typing import NamedTuple
 
 import numpy as np
@@ -19,6 +20,7 @@ import torch.nn as nn
 
 from . import addressing as A
 from . import link as Lk
+from .memory_tape import MemoryTape
 
 
 class DNCState(NamedTuple):
@@ -145,6 +147,10 @@ class DNC(nn.Module):
         leaves every equation to autograd (the reference).
       stop_usage_gradient: no gradient through `w^w_{t-1}` in the usage (eq. 5, as DeepMind);
         False makes every step fully differentiable (used by the gradient checks).
+      memory_checkpoint: 0 (or 1) keeps every step's memory `M_t` for backward; `S >= 2` keeps it only
+        every `S` steps of a `forward` call and rebuilds the rest in backward from the kept ones
+        (`dnc.memory_tape`): the same gradients, `[B, N, W]` per step less activation memory, one
+        more erase-and-write pass per step.
 
     Shapes: `forward(x [T, B, X], state) -> (y [T, B, Y], state)`, `step(x [B, X], state) ->
     (y [B, Y], state)`. The output `y_t = W_y [h_t ; flatten(r_t)] + b_y`.
@@ -162,6 +168,7 @@ class DNC(nn.Module):
         clip: float | None = 20.0,
         fused: bool = True,
         stop_usage_gradient: bool = True,
+        memory_checkpoint: int = 0,
     ):
         super().__init__()
         for name, value in (("input_size", input_size), ("output_size", output_size), ("hidden_size", hidden_size),
@@ -170,6 +177,9 @@ class DNC(nn.Module):
                 raise ValueError(f"DNC {name} must be at least 1, got {value}")
         if int(sparse_k) < 0:
             raise ValueError(f"DNC sparse_k must be 0 (dense) or positive, got {sparse_k}")
+        if int(memory_checkpoint) < 0:
+            raise ValueError(f"DNC memory_checkpoint must be 0 (keep every memory) or a spacing S >= 1, "
+                             f"got {memory_checkpoint}")
         self.input_size = input_size
         self.output_size = output_size
         self.hidden_size = hidden_size
@@ -180,6 +190,7 @@ class DNC(nn.Module):
         self.clip = clip
         self.fused = fused
         self.stop_usage_gradient = stop_usage_gradient
+        self.memory_checkpoint = int(memory_checkpoint)
         W, R, H = memory_width, read_heads, hidden_size
         # 1. controller: LSTM over [x_t ; flatten(r_{t-1})]; gates ordered i, f, g, o as nn.LSTM
         self.controller = nn.LSTMCell(input_size + R * W, H)
@@ -231,8 +242,17 @@ class DNC(nn.Module):
         )
 
     # -- one step -------------------------------------------------------------------------------
-    def _step(self, x: torch.Tensor, s: DNCState, in_place: bool = False) -> tuple[torch.Tensor, DNCState]:
-        """Equations 1-13 for one step: `([h_t ; flatten(r_t)] [B, H + R W], state)`."""
+    def _erase_and_write(self, in_place: bool):
+        """The erase-and-write (eq. 8) this module's steps run."""
+        if in_place:
+            return A.erase_and_write_
+        return A.fused_erase_and_write if self.fused else A.erase_and_write
+
+    def _step(self, x: torch.Tensor, s: DNCState, in_place: bool = False,
+              tape: MemoryTape | None = None, t: int = 0) -> tuple[torch.Tensor, DNCState]:
+        """Equations 1-13 for one step: `([h_t ; flatten(r_t)] [B, H + R W], state)`.
+
+        With a `tape`, the new memory is recorded as step `t` before anything saves it."""
         B = x.shape[0]
         if in_place and torch.is_grad_enabled():
             raise ValueError("DNC: in_place=True overwrites the state, which autograd needs; "
@@ -263,9 +283,9 @@ class DNC(nn.Module):
             c_w = A.content_weighting(s.memory, io["write_key"], io["write_strength"]).squeeze(1)
             ww = A.write_weighting(alloc, c_w, g_a, g_w)
         # 8. erase and write
-        erase_and_write = A.erase_and_write_ if in_place else A.fused_erase_and_write if fused \
-            else A.erase_and_write
-        memory = erase_and_write(s.memory, ww, io["erase"], io["write_vector"])
+        memory = self._erase_and_write(in_place)(s.memory, ww, io["erase"], io["write_vector"])
+        if tape is not None:
+            tape.record(t, memory, ww, io["erase"], io["write_vector"])
         # 9, 11. link (with the previous precedence) and directional weightings; in the fused
         # variants already mixed by the read modes (the directional part of eq. 12)
         link_index = s.link_index
@@ -316,15 +336,20 @@ class DNC(nn.Module):
         `initial_state(B, memory_slots=N2)` to run on a larger (or smaller) memory. `in_place=True`
         (under `torch.no_grad()`) writes the new memory and the dense link into the passed state's
         tensors instead of fresh ones, so the state passed in must not be used again; the values
-        are the same.
+        are the same. With `memory_checkpoint=S` (and autograd on) the memories of this call are
+        kept for backward every `S` steps only.
         """
         if x.dim() != 3 or x.shape[-1] != self.input_size:
             raise ValueError(f"DNC input must be [T, B, {self.input_size}], got {tuple(x.shape)}")
         if state is None:
             state = self.initial_state(x.shape[1], device=x.device, dtype=x.dtype)
         features = []
-        for x_t in x.unbind(0):
-            f, state = self._step(x_t, state, in_place)
-            features.append(f)
+        tape = None
+        if self.memory_checkpoint > 1 and torch.is_grad_enabled() and not in_place:
+            tape = MemoryTape(self.memory_checkpoint, self._erase_and_write(False), state.memory)
+        with tape.hooks() if tape is not None else nullcontext():
+            for t, x_t in enumerate(x.unbind(0), 1):
+                f, state = self._step(x_t, state, in_place, tape, t)
+                features.append(f)
         # 14. one output product for the whole sequence (it is outside the recurrence)
         return self.output(torch.stack(features, 0)), state

@@ -1,4 +1,5 @@
-"""Optional, process-wide settings that make the DNC faster on the CPU.
+"""Optional, process-wide settings that make the DNC faster on the CPU, and a count of what
+autograd keeps for backward.
 
 The DNC allocates a few large tensors per step (the `[B, N, N]` link and its gradient). glibc
 returns such blocks to the kernel on `free` and maps fresh, zero-filled pages on the next
@@ -6,6 +7,11 @@ allocation, so every step pays page faults that cost several times the arithmeti
 ms to allocate and fill 8 MiB fresh against 0.34 ms reusing it). `tune_allocator()` asks glibc to
 keep freed blocks of up to 32 MiB for reuse. It changes the whole process's `malloc`, so it is
 opt-in: the benchmark and `python -m dnc.tasks` call it; library users may.
+
+`count_saved()` counts the bytes of the tensors autograd saves for backward while a graph is built
+(the benchmark's activation memory, and the tests of `memory_checkpoint`). A `MemoryTape` installs
+its own saved-tensor hooks, which hide what it lets through from any outer hooks, so it reports
+those tensors here itself (`note_saved`).
 """
 
 from __future__ import annotations
@@ -13,6 +19,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import sys
+import threading
+from contextlib import contextmanager
+
+import torch
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -30,3 +40,54 @@ def tune_allocator() -> bool:
         return bool(ok)
     except (OSError, AttributeError):
         return False
+
+
+_COUNT = threading.local()
+
+
+def note_saved(tensor: torch.Tensor) -> None:
+    """Add `tensor`'s storage to the innermost running `count_saved()` on this thread, if any."""
+    seen = getattr(_COUNT, "seen", None)
+    if seen is None:
+        return
+    try:
+        storage = tensor.untyped_storage()
+    except (RuntimeError, NotImplementedError):  # e.g. sparse or meta tensors: nothing to count
+        return
+    seen.setdefault(storage.data_ptr(), storage.nbytes())
+
+
+class SavedBytes:
+    """The result of `count_saved`: `nbytes`, the distinct storages saved, excluded ones left out."""
+
+    def __init__(self, exclude):
+        self.seen: dict[int, int] = {}
+        self._exclude = {t.untyped_storage().data_ptr() for t in exclude}
+
+    @property
+    def nbytes(self) -> int:
+        return sum(n for ptr, n in self.seen.items() if ptr not in self._exclude)
+
+
+@contextmanager
+def count_saved(exclude=()):
+    """Count the bytes autograd keeps for backward of the graph built in the `with` body.
+
+    Counts each distinct storage once (views and the same tensor saved by several operations share
+    one), and leaves out the storages of the tensors in `exclude` (a model's parameters, which
+    backward also holds but which are not activations). Yields a `SavedBytes`; read its `nbytes`
+    after the body.
+    """
+    result = SavedBytes(exclude)
+    outer = getattr(_COUNT, "seen", None)
+    _COUNT.seen = result.seen
+
+    def pack(tensor):
+        note_saved(tensor)
+        return tensor
+
+    try:
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+            yield result
+    finally:
+        _COUNT.seen = outer

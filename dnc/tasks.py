@@ -75,6 +75,9 @@ class Settings:
     """R; thesis 3.2 (its DNC default): 4"""
     sparse_k: int = 0
     """0 = dense link, else the sparse link's K (Graves et al. 2016)"""
+    memory_checkpoint: int = 0
+    """0 keeps every step's memory for backward; S >= 2 keeps it every S steps and rebuilds the
+    rest (less activation memory, the same gradients)"""
     learning_rate: float = 1e-3
     """Adam step size at the start (not given in the thesis; Graves et al. 2016: 1e-4, RMSProp)"""
     final_learning_rate: float = 1e-4
@@ -109,7 +112,7 @@ class Settings:
         """The settings a snapshot must agree with to be resumed (everything but the run length)."""
         d = dataclasses.asdict(self)
         for k in ("iterations", "log_interval", "snapshot_interval", "test_batches", "test_factor",
-                  "test_memory_slots", "preset"):
+                  "test_memory_slots", "preset", "memory_checkpoint"):
             d.pop(k)
         return d
 
@@ -251,7 +254,7 @@ def make_model(s: Settings) -> nn.Module:
     X, Y = task_sizes(s)
     if s.model == "dnc":
         return DNC(X, Y, hidden_size=s.hidden_size, memory_slots=s.memory_slots, memory_width=s.memory_width,
-                   read_heads=s.read_heads, sparse_k=s.sparse_k)
+                   read_heads=s.read_heads, sparse_k=s.sparse_k, memory_checkpoint=s.memory_checkpoint)
     return LSTMModel(X, Y, s.hidden_size)
 
 

@@ -398,3 +398,82 @@ def test_sparse_step_saves_at_most_its_budget_per_slot():
     assert slope <= budget, (slope, budget)
     assert slope >= 0.9 * budget  # the count sees the step's tensors (the budget is not loose)
     assert large <= 1.1 * budget * 128  # what does not grow with N is small here
+
+
+# -- memory checkpoint --------------------------------------------------------------------------
+@pytest.mark.parametrize("kw", all_variants() + [dict(stop_usage_gradient=False)])
+@pytest.mark.parametrize("every", [2, 3, 20])
+def test_memory_checkpoint_gives_exactly_the_same_values_and_gradients(kw, every):
+    """The memories rebuilt in backward are those of the forward pass, so everything agrees
+    exactly, gradients into the initial state included; T = 7 is not a multiple of `every`."""
+    T, B = 7, 2
+    results = []
+    for spacing in (0, every):
+        model = make(memory_checkpoint=spacing, **kw)
+        state = model.initial_state(B, dtype=torch.float64)
+        state = state._replace(memory=torch.randn(B, N, W, dtype=torch.float64,
+                                                  generator=torch.Generator().manual_seed(5)).requires_grad_())
+        y, final = model(inputs(T, B), state)
+        (y.square().sum() + (final.memory * final.read_weights.sum(1).unsqueeze(-1)).sum()).backward()
+        results.append((y, final, [p.grad for p in model.parameters()], state.memory.grad))
+    (y0, s0, g0, m0), (y1, s1, g1, m1) = results
+    assert torch.equal(y0, y1)
+    for a, b in zip(s0, s1, strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(g0 + [m0], g1 + [m1], strict=True):
+        assert torch.equal(a, b)
+
+
+def test_memory_checkpoint_keeps_the_memory_only_every_s_steps():
+    """The saved bytes fall by exactly the memories not kept, `[B, N, W]` each (all of steps 1-10
+    but 4 and 8 with S = 4), and backward rebuilds each segment once."""
+    from dnc import memory_tape
+    from dnc.perf import count_saved
+
+    T, B = 10, 2
+    counts, rebuilds = [], []
+    original = memory_tape.MemoryTape.memory
+
+    def counting(self, t):
+        before = self.rebuilds
+        out = original(self, t)
+        rebuilds.append(self.rebuilds - before)
+        return out
+
+    for spacing in (0, 4):
+        model = make(memory_checkpoint=spacing, sparse_k=3, dtype=torch.float32)
+        with count_saved(exclude=list(model.parameters())) as counted:
+            y, _ = model(inputs(T, B, dtype=torch.float32))
+        counts.append(counted.nbytes)
+        memory_tape.MemoryTape.memory = counting
+        try:
+            y.sum().backward()
+        finally:
+            memory_tape.MemoryTape.memory = original
+    not_kept = T - 2  # M_4 and M_8 are kept; M_10, which step 10's read saves, is rebuilt
+    assert counts[0] - counts[1] == not_kept * B * N * W * 4, counts
+    assert sum(rebuilds) == 3  # segments 1-3, 5-7 and 9-10, each rebuilt once
+
+
+def test_memory_checkpoint_is_off_without_autograd_and_rejects_bad_spacings():
+    model = make(memory_checkpoint=3)
+    with torch.no_grad():
+        y, _ = model(inputs(4, 2))
+    torch.testing.assert_close(y, make()(inputs(4, 2))[0].detach(), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="memory_checkpoint"):
+        make(memory_checkpoint=-1)
+    from dnc.memory_tape import MemoryTape
+
+    with pytest.raises(ValueError, match="every"):
+        MemoryTape(1, lambda *a: a[0], torch.zeros(1, 2, 3))
+    tape = MemoryTape(2, lambda *a: a[0], torch.zeros(1, 2, 3))
+    with pytest.raises(ValueError, match="step 2 recorded after step 0"):
+        tape.record(2, torch.zeros(1, 2, 3), torch.zeros(1, 2), torch.zeros(1, 3), torch.zeros(1, 3))
+
+
+def test_memory_checkpoint_survives_a_second_backward_with_retain_graph():
+    model = make(memory_checkpoint=3)
+    y, _ = model(inputs(8, 2))
+    (first,) = torch.autograd.grad(y.sum(), model.interface.weight, retain_graph=True)
+    (second,) = torch.autograd.grad(y.sum(), model.interface.weight)
+    assert torch.equal(first, second)

@@ -122,6 +122,21 @@ def test_model_trains_end_to_end_on_the_smoke_tag(latents, tmp_path, model_type)
     assert len(rows) == 3 and rows[0].startswith("epoch,loss,nll")
 
 
+def test_the_dnc_memory_checkpoint_trains_to_the_same_weights(latents, tmp_path):
+    """`--memory_checkpoint` changes what backward keeps, not what it computes."""
+    argv = [*SMOKE, "--model_type", "dnc", "--epoch", "2"]
+    plain = model_stage.main([*argv, "--data_dir", str(fresh(latents, tmp_path, "plain"))])
+    checkpointed = model_stage.main([*argv, "--memory_checkpoint", "3",
+                                     "--data_dir", str(fresh(latents, tmp_path, "checkpointed"))])
+    net, settings = load_model(checkpointed / "model.npz")
+    assert settings["memory_checkpoint"] == 3 and net.core.dnc.memory_checkpoint == 3
+    plain_arrays, checkpointed_arrays = load_npz(plain / "model.npz"), load_npz(checkpointed / "model.npz")
+    weights = [k for k, v in plain_arrays.items() if isinstance(v, np.ndarray)]
+    assert "core.dnc.interface.weight" in weights
+    for key in weights:
+        np.testing.assert_array_equal(plain_arrays[key], checkpointed_arrays[key], err_msg=key)
+
+
 @pytest.mark.parametrize("pool", [0, 2])
 def test_an_interrupted_run_resumes_to_the_same_weights(latents, tmp_path, monkeypatch, pool):
     argv = [*SMOKE, "--epoch", "3", "--length_pool", str(pool)]

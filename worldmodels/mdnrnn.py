@@ -77,11 +77,12 @@ class DNCCore(nn.Module):
     """The DNC as a recurrent layer: its output y_t (B, H) feeds the heads."""
 
     def __init__(self, input_size: int, hidden_size: int, memory_slots: int, memory_width: int,
-                 read_heads: int, sparse_k: int):
+                 read_heads: int, sparse_k: int, memory_checkpoint: int = 0):
         super().__init__()
         from dnc import DNC
 
-        self.dnc = DNC(input_size, hidden_size, hidden_size, memory_slots, memory_width, read_heads, sparse_k)
+        self.dnc = DNC(input_size, hidden_size, hidden_size, memory_slots, memory_width, read_heads, sparse_k,
+                       memory_checkpoint=memory_checkpoint)
 
     def initial_state(self, batch: int, device=None, memory_slots: int | None = None):
         return self.dnc.initial_state(batch, memory_slots=memory_slots, device=device)
@@ -103,14 +104,15 @@ class MDNRNN(nn.Module):
     def __init__(self, z_dim: int, action_dim: int, hidden_dim: int = 256, mixtures: int = 5,
                  layout: str = "per_dimension", model_type: str = "lstm", predict_done: bool = False,
                  memory_slots: int = 256, memory_width: int = 64, read_heads: int = 4, sparse_k: int = 0,
-                 output: str = "mdn", done_pos_weight: float = 1.0):
+                 output: str = "mdn", done_pos_weight: float = 1.0, memory_checkpoint: int = 0):
         super().__init__()
         self.z_dim, self.action_dim, self.hidden_dim = z_dim, action_dim, hidden_dim
         self.model_type, self.output = model_type, output
         if model_type == "lstm":
             self.core = LSTMCore(z_dim + action_dim, hidden_dim)
         elif model_type == "dnc":
-            self.core = DNCCore(z_dim + action_dim, hidden_dim, memory_slots, memory_width, read_heads, sparse_k)
+            self.core = DNCCore(z_dim + action_dim, hidden_dim, memory_slots, memory_width, read_heads, sparse_k,
+                                memory_checkpoint)
         else:
             raise ValueError(f"MDNRNN: model_type must be lstm or dnc, got {model_type!r}")
         self.mdn = MDNHead(hidden_dim, z_dim, mixtures, layout) if output == "mdn" else None
@@ -182,7 +184,8 @@ def build_model(settings: dict) -> MDNRNN:
     return MDNRNN(settings["z_dim"], settings["action_dim"], settings["hidden_dim"], settings["mixtures"],
                   settings["mixture_layout"], settings["model_type"], settings["predict_done"],
                   settings["memory_slots"], settings["memory_width"], settings["read_heads"],
-                  settings["sparse_k"], settings["model_output"], settings.get("done_pos_weight", 1.0))
+                  settings["sparse_k"], settings["model_output"], settings.get("done_pos_weight", 1.0),
+                  settings.get("memory_checkpoint", 0))
 
 
 def load_model(path, device="cpu") -> tuple[MDNRNN, dict]:

@@ -149,6 +149,9 @@ class ModelSettings(CommonSettings):
     read_heads: int = setting(4, "DNC read heads R", "Table 4.7", minimum=1)
     sparse_k: int = setting(0, "sparse link matrix with K entries per row (0 = dense)",
                             "Graves et al. (2016); thesis 3.2.2", minimum=0)
+    memory_checkpoint: int = setting(0, "keep the DNC memory for backward every S steps only and "
+                                     "rebuild the rest (0 = keep all; same gradients, less memory)",
+                                     identity=False, minimum=0)
 
 
 @dataclass
