@@ -16,8 +16,8 @@ Time: the best (minimum) of `--repeats` forward+backward passes over `--steps` t
 divided by the timesteps, after one warm-up pass (which also compiles the Numba kernels).
 Activation memory: the bytes of the distinct tensor storages autograd keeps for backward
 (counted with `dnc.perf.count_saved`, which also sees what a memory checkpoint's tape holds),
-divided by the timesteps; on CUDA also the peak allocated memory. The counts do not depend on the machine or its load (`--memory_only`
-prints them without timing anything).
+divided by the timesteps; on CUDA also the peak allocated memory. The counts do not depend on the
+machine or its load (`--memory_only` prints them without timing anything).
 """
 
 from __future__ import annotations

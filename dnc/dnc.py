@@ -11,6 +11,7 @@ erase and write (8), link (9), precedence (10), directional weightings (11), rea
 
 from __future__ import annotations
 
+import warnings
 from contextlib import nullcontext
 from typing import NamedTuple
 
@@ -20,7 +21,7 @@ import torch.nn as nn
 
 from . import addressing as A
 from . import link as Lk
-from .memory_tape import MemoryTape
+from .memory_tape import MemoryTape, outer_hooks_active
 
 
 class DNCState(NamedTuple):
@@ -119,6 +120,15 @@ class DNCState(NamedTuple):
                 t = t.to(dtype)
             out.append(t)
         return cls(*out)
+
+
+_WARNED: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        warnings.warn(message, stacklevel=3)
 
 
 def _initial_link_index(batch: int, slots: int, k: int, device) -> torch.Tensor:
@@ -346,7 +356,11 @@ class DNC(nn.Module):
         features = []
         tape = None
         if self.memory_checkpoint > 1 and torch.is_grad_enabled() and not in_place:
-            tape = MemoryTape(self.memory_checkpoint, self._erase_and_write(False), state.memory)
+            if outer_hooks_active():
+                _warn_once("DNC: memory_checkpoint is off inside other saved-tensor hooks (such as "
+                           "torch.utils.checkpoint or save_on_cpu); every memory is kept")
+            else:
+                tape = MemoryTape(self.memory_checkpoint, self._erase_and_write(False), state.memory)
         with tape.hooks() if tape is not None else nullcontext():
             for t, x_t in enumerate(x.unbind(0), 1):
                 f, state = self._step(x_t, state, in_place, tape, t)

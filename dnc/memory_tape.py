@@ -31,6 +31,21 @@ def _storage(t: torch.Tensor) -> int:
     return t.untyped_storage().data_ptr()
 
 
+def outer_hooks_active() -> bool:
+    """Whether saved-tensor hooks other than `perf.count_saved`'s are active on this thread (for
+    example `torch.utils.checkpoint` or `torch.autograd.graph.save_on_cpu`). A tape's own hooks
+    would hide the DNC's tensors from them, so the DNC then keeps its memories instead. (torch has
+    no public query for this; where its private one is missing, none are assumed.)"""
+    top = getattr(torch._C._autograd, "_top_saved_tensors_default_hooks", None)
+    if top is None:
+        return False
+    try:
+        hooks = top(False)
+    except (TypeError, RuntimeError):
+        return False
+    return hooks is not None and hooks[0] is not perf.counting_pack_hook()
+
+
 class MemoryTape:
     """The memories of one `forward` call, kept every `every` steps and rebuilt in backward.
 

@@ -79,15 +79,21 @@ def count_saved(exclude=()):
     after the body.
     """
     result = SavedBytes(exclude)
-    outer = getattr(_COUNT, "seen", None)
+    outer = getattr(_COUNT, "seen", None), getattr(_COUNT, "pack", None)
     _COUNT.seen = result.seen
 
     def pack(tensor):
         note_saved(tensor)
         return tensor
 
+    _COUNT.pack = pack
     try:
         with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
             yield result
     finally:
-        _COUNT.seen = outer
+        _COUNT.seen, _COUNT.pack = outer
+
+
+def counting_pack_hook():
+    """The pack hook of the innermost running `count_saved()` on this thread, or None."""
+    return getattr(_COUNT, "pack", None)
