@@ -76,6 +76,27 @@ def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
                 np.testing.assert_allclose(a[k], b[k], rtol=1e-6, atol=1e-7, err_msg=k)
 
 
+def test_memory_checkpoint_trains_to_the_same_weights_and_may_resume_either_way(tmp_path):
+    """`--memory_checkpoint` changes what backward keeps, not what it computes: the same weights bit
+    for bit; it is not part of the snapshot's identity, so a run started without it resumes with it."""
+    base = ["copy", "--model", "dnc", "--snapshot_interval", "5", "--max_length", "6",
+            "--final_learning_rate", "0.001"] + TINY[:-4] + TINY[-2:]
+
+    def weights(name):
+        with np.load(tmp_path / name / "dnc/copy/dnc/snapshot.npz", allow_pickle=False) as f:
+            assert int(f["iteration"]) == 20
+            return {k: f[k] for k in f.files if k.startswith(("model/", "optim/"))}
+
+    tasks.main(base + ["--data_dir", str(tmp_path / "plain"), "--iterations", "20"])
+    tasks.main(base + ["--data_dir", str(tmp_path / "checkpointed"), "--iterations", "20", "--memory_checkpoint", "3"])
+    tasks.main(base + ["--data_dir", str(tmp_path / "resumed"), "--iterations", "10"])
+    tasks.main(base + ["--data_dir", str(tmp_path / "resumed"), "--iterations", "20", "--memory_checkpoint", "3"])
+    plain, checkpointed, resumed = weights("plain"), weights("checkpointed"), weights("resumed")
+    for k, v in plain.items():
+        np.testing.assert_array_equal(v, checkpointed[k], err_msg=k)
+        np.testing.assert_allclose(v, resumed[k], rtol=1e-6, atol=1e-7, err_msg=k)  # as an uninterrupted run
+
+
 def test_generalise_writes_csv_and_png_for_both_models(tmp_path):
     args = ["addition", "--generalise", "--iterations", "10", "--test_factor", "2", "--test_batches", "1",
             "--data_dir", str(tmp_path)] + TINY
