@@ -11,6 +11,7 @@ outputs are checked against the `DNC`'s before anything is timed).
     python bench/bench_dnc.py --threads 1 --repeats 5
     python bench/bench_dnc.py --quick          # B = 32 only, fewer repeats
     python bench/bench_dnc.py --memory_only    # the saved-bytes counts only, no timing
+    GOMP_SPINCOUNT=300000 python bench/bench_dnc.py   # libgomp's default spin (the benchmark sets 10000)
 
 Time: the best (minimum) of `--repeats` forward+backward passes over `--steps` timesteps,
 divided by the timesteps, after one warm-up pass (which also compiles the Numba kernels).
@@ -29,6 +30,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# libgomp reads this once, when torch loads (dnc/perf.py); an exported value is kept
+os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
@@ -143,7 +146,8 @@ def main(argv=None) -> int:
     print(f"DNC benchmark: {device}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"T={T}, X={X}, H={H}, W={W}, R={R}, malloc tuned: {tuned}, "
           + (f"best of {repeats}" if timed else "saved bytes only, nothing timed"))
-    print(f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} at start")
+    print(f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} at start, "
+          f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT')}")
 
     def build(N, **kw):
         torch.manual_seed(0)

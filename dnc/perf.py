@@ -8,6 +8,16 @@ ms to allocate and fill 8 MiB fresh against 0.34 ms reusing it). `tune_allocator
 keep freed blocks of up to 32 MiB for reuse. It changes the whole process's `malloc`, so it is
 opt-in: the benchmark and `python -m dnc.tasks` call it; library users may.
 
+`GOMP_SPINCOUNT`: torch's CPU builds run their parallel regions on GNU OpenMP, whose idle workers
+spin about 300,000 times before they sleep. The DNC's Numba kernels run on their own threads (the
+kernels' `omp` layer would load a second OpenMP runtime, not torch's), which the spinning workers
+then crowd off the 2 cores; with `GOMP_SPINCOUNT=10000` the workers sleep sooner. libgomp reads it
+once, when torch is imported, so it must be in the environment before: the benchmark sets it,
+`python -m dnc.tasks` restarts itself with it (`with_openmp_spincount`), and a user may export it
+(an explicit value, libgomp's default included, is always kept). Measured, B = 32, N = 256, dense,
+forward+backward: about 10% faster; it slowed a B = 16 LSTM of 512 units by about as much, so the
+stages that train LSTMs leave it alone.
+
 `count_saved()` counts the bytes of the tensors autograd saves for backward while a graph is built
 (the benchmark's activation memory, and the tests of `memory_checkpoint`). A `MemoryTape` installs
 its own saved-tensor hooks, which hide what it lets through from any outer hooks, so it reports
@@ -18,11 +28,15 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
 import threading
 from contextlib import contextmanager
 
 import torch
+
+OPENMP_SPINCOUNT = "10000"
+"""The `GOMP_SPINCOUNT` the DNC's entry points ask for (see the module docstring)."""
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -40,6 +54,18 @@ def tune_allocator() -> bool:
         return bool(ok)
     except (OSError, AttributeError):
         return False
+
+
+def with_openmp_spincount(argv: list[str]) -> None:
+    """Restart this process as `python argv...` with `GOMP_SPINCOUNT` set, unless it is set already
+    or this is not Linux. Call it first thing in a `__main__` block; it returns only if nothing
+    was to be done (then the process runs on as it is)."""
+    if "GOMP_SPINCOUNT" in os.environ or not sys.platform.startswith("linux"):
+        return
+    env = dict(os.environ, GOMP_SPINCOUNT=OPENMP_SPINCOUNT)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, *argv], env)
 
 
 _COUNT = threading.local()

@@ -120,3 +120,22 @@ def test_each_task_learns_with_the_dnc(tmp_path, task):
     rows = list(csv.DictReader(open(tmp_path / "log.csv")))
     factor = 0.75 if task == "sort" else 0.5
     assert float(rows[-1]["loss"]) < factor * float(rows[0]["loss"]), rows
+
+
+def test_the_cli_restarts_itself_with_the_openmp_spincount_and_keeps_an_explicit_one(tmp_path):
+    """`python -m dnc.tasks` needs GOMP_SPINCOUNT before torch loads (dnc/perf.py), so it restarts
+    itself with it; a value the user exported is kept as it is."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "show.py"
+    script.write_text("import os, sys\nfrom dnc.perf import with_openmp_spincount\n"
+                      "with_openmp_spincount([sys.argv[0], 'again'])\n"
+                      "print(os.environ.get('GOMP_SPINCOUNT'), sys.argv[1:])\n")
+    env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"}
+    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split("\n")[0] == "10000 ['again']"
+    out = subprocess.run([sys.executable, str(script), "first"], env=env | {"GOMP_SPINCOUNT": "300000"},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.split("\n")[0] == "300000 ['first']"
