@@ -15,8 +15,8 @@ then crowd off the 2 cores; with `GOMP_SPINCOUNT=10000` the workers sleep sooner
 once, when torch is imported, so it must be in the environment before: the benchmark sets it,
 `python -m dnc.tasks` restarts itself with it (`with_openmp_spincount`), and a user may export it
 (an explicit value, libgomp's default included, is always kept). Measured, B = 32, N = 256, dense,
-forward+backward: about 10% faster; it slowed a B = 16 LSTM of 512 units by about as much, so the
-stages that train LSTMs leave it alone.
+forward+backward: about 10% faster; it slowed a B = 16 LSTM of 512 units by about as much and
+did not change the quick MDN-DNC (N = 64), so the stages leave it to the user (docs/dnc.md).
 
 `count_saved()` counts the bytes of the tensors autograd saves for backward while a graph is built
 (the benchmark's activation memory, and the tests of `memory_checkpoint`). A `MemoryTape` installs
