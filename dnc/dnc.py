@@ -122,15 +122,6 @@ class DNCState(NamedTuple):
         return cls(*out)
 
 
-_WARNED: set[str] = set()
-
-
-def _warn_once(message: str) -> None:
-    if message not in _WARNED:
-        _WARNED.add(message)
-        warnings.warn(message, stacklevel=3)
-
-
 def _initial_link_index(batch: int, slots: int, k: int, device) -> torch.Tensor:
     """`[B, N, K]` int32 columns `0..K-1` in each row (their values start at zero)."""
     return torch.arange(k, dtype=torch.int32, device=device).expand(batch, slots, k).contiguous()
@@ -357,8 +348,8 @@ class DNC(nn.Module):
         tape = None
         if self.memory_checkpoint > 1 and torch.is_grad_enabled() and not in_place:
             if outer_hooks_active():
-                _warn_once("DNC: memory_checkpoint is off inside other saved-tensor hooks (such as "
-                           "torch.utils.checkpoint or save_on_cpu); every memory is kept")
+                warnings.warn("DNC: memory_checkpoint is off inside other saved-tensor hooks (such as "
+                              "torch.utils.checkpoint or save_on_cpu); every memory is kept", stacklevel=2)
             else:
                 tape = MemoryTape(self.memory_checkpoint, self._erase_and_write(False), state.memory)
         with tape.hooks() if tape is not None else nullcontext():

@@ -482,9 +482,6 @@ def test_memory_checkpoint_survives_a_second_backward_with_retain_graph():
 def test_memory_checkpoint_steps_aside_for_other_saved_tensor_hooks():
     """Inside another library's saved-tensor hooks (here `save_on_cpu`) the tape would hide the
     DNC's tensors from them: the DNC keeps its memories instead, says so, and stays correct."""
-    import dnc.dnc as D
-
-    D._WARNED.clear()
     plain, checkpointed = make(), make(memory_checkpoint=3)
     y0, _ = plain(inputs(7, 2))
     with torch.autograd.graph.save_on_cpu(), pytest.warns(UserWarning, match="memory_checkpoint is off"):
