@@ -56,16 +56,17 @@ def tune_allocator() -> bool:
         return False
 
 
-def with_openmp_spincount(argv: list[str]) -> None:
-    """Restart this process as `python argv...` with `GOMP_SPINCOUNT` set, unless it is set already
-    or this is not Linux. Call it first thing in a `__main__` block; it returns only if nothing
-    was to be done (then the process runs on as it is)."""
+def with_openmp_spincount() -> None:
+    """Restart this process, with the command line it was started with (`sys.orig_argv`, the
+    interpreter's own options included), with `GOMP_SPINCOUNT` set, unless it is set already or
+    this is not Linux. Call it first thing in a `__main__` block; it returns only if nothing was to
+    be done (then the process runs on as it is)."""
     if "GOMP_SPINCOUNT" in os.environ or not sys.platform.startswith("linux"):
         return
     env = dict(os.environ, GOMP_SPINCOUNT=OPENMP_SPINCOUNT)
     sys.stdout.flush()
     sys.stderr.flush()
-    os.execve(sys.executable, [sys.executable, *argv], env)
+    os.execve(sys.executable, sys.orig_argv, env)
 
 
 _COUNT = threading.local()

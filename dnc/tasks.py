@@ -539,5 +539,5 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from .perf import with_openmp_spincount
 
-    with_openmp_spincount(["-m", "dnc.tasks", *sys.argv[1:]])
+    with_openmp_spincount()
     sys.exit(main())

@@ -131,11 +131,12 @@ def test_the_cli_restarts_itself_with_the_openmp_spincount_and_keeps_an_explicit
 
     script = tmp_path / "show.py"
     script.write_text("import os, sys\nfrom dnc.perf import with_openmp_spincount\n"
-                      "with_openmp_spincount([sys.argv[0], 'again'])\n"
-                      "print(os.environ.get('GOMP_SPINCOUNT'), sys.argv[1:])\n")
+                      "print('started')\nwith_openmp_spincount()\n"
+                      "print(os.environ.get('GOMP_SPINCOUNT'), sys.argv[1:], sys.flags.optimize)\n")
     env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"}
-    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.split("\n")[0] == "10000 ['again']"
+    out = subprocess.run([sys.executable, "-O", str(script), "a", "b"], env=env, capture_output=True, text=True,
+                         check=True)  # the restart keeps the arguments and the interpreter's -O
+    assert out.stdout.split("\n")[:3] == ["started", "started", "10000 ['a', 'b'] 1"]
     out = subprocess.run([sys.executable, str(script), "first"], env=env | {"GOMP_SPINCOUNT": "300000"},
                          capture_output=True, text=True, check=True)
-    assert out.stdout.split("\n")[0] == "300000 ['first']"
+    assert out.stdout.split("\n")[:2] == ["started", "300000 ['first'] 0"]
