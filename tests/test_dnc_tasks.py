@@ -79,8 +79,8 @@ def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
 def test_memory_checkpoint_trains_to_the_same_weights_and_may_resume_either_way(tmp_path):
     """`--memory_checkpoint` changes what backward keeps, not what it computes: the same weights bit
     for bit; it is not part of the snapshot's identity, so a run started without it resumes with it."""
-    base = ["copy", "--model", "dnc", "--snapshot_interval", "5", "--max_length", "6",
-            "--final_learning_rate", "0.001"] + TINY[:-4] + TINY[-2:]
+    base = ["copy", "--model", "dnc", "--snapshot_interval", "5", "--final_learning_rate", "0.001",
+            *TINY, "--max_length", "6"]  # the later --max_length wins: sequences longer than S = 3
 
     def weights(name):
         with np.load(tmp_path / name / "dnc/copy/dnc/snapshot.npz", allow_pickle=False) as f:
