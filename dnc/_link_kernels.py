@@ -1,5 +1,6 @@
 """Fused CPU kernels (Numba): the dense link (one pass over `[B, N, N]` each way), the
-erase-and-write, and the sparse link's directional weightings (with the read modes' mix).
+erase-and-write, the sparse link's directional weightings (with the read modes' mix), and the
+usage and allocation (retention, usage, the sort and the allocation's products in one call).
 
 `DenseLink` (dnc/link.py) calls these for contiguous CPU tensors when Numba is importable, and
 falls back to batched torch operations otherwise (CUDA, or no Numba). Each kernel works on one row
@@ -19,6 +20,8 @@ import types
 
 import numpy as np
 from numba import njit, prange  # prange runs as range: the kernels are serial
+
+from .addressing import EPSILON
 
 
 def _link_forward(prev_link, w, p, wr, link, fwd, bwd):  # pragma: no cover - compiled
@@ -229,6 +232,140 @@ def _sparse_mix_backward(values, index, wr, mode_b, mode_f, grad, grad_values, g
             grad_mode_f[b, r] = sum_f
 
 
+def _stable_order(keys, order, scratch, count):  # pragma: no cover - compiled
+    """The stable ascending order of `keys [N]` into `order [N]` (int32), by a least-significant
+    digit radix sort on bytes. `keys` are the bits of non-negative floats (as unsigned integers of
+    their width), which sort as the floats do; `scratch [N]` int32 and `count [256]` are work space.
+    (Numba's `argsort(kind="mergesort")` took three times as long on 256 keys.)
+    """
+    N = keys.shape[0]
+    for k in range(N):
+        order[k] = k
+    for d in range(keys.itemsize):
+        shift = 8 * d
+        for c in range(256):
+            count[c] = 0
+        for k in range(N):
+            count[(keys[k] >> shift) & 255] += 1
+        if count[(keys[0] >> shift) & 255] == N:
+            continue  # every key has this byte: the order stays
+        total = 0
+        for c in range(256):
+            n = count[c]
+            count[c] = total
+            total += n
+        for k in range(N):
+            i = order[k]
+            c = (keys[i] >> shift) & 255
+            scratch[count[c]] = i
+            count[c] += 1
+        for k in range(N):
+            order[k] = scratch[k]
+
+
+def _usage_allocation_forward(prev_usage, w, wr, free_gates, gate, key_type, u, alloc,
+                              phi):  # pragma: no cover - compiled
+    """`u = (u' + w - u' w) prod_r (1 - f_r wr_r)` (eqs. 4, 5) and `alloc = gate * a(u)` (eq. 6),
+    with `phi` the stable ascending order of `u_hat = eps + (1 - eps) u` (int32).
+
+    Shapes: prev_usage, w, u, alloc, phi `[B, N]`; wr `[B, R, N]`; free_gates `[B, R]`; gate
+    `[B, 1]`; key_type an empty unsigned array of the floats' width (the sort's keys).
+    """
+    B, R, N = wr.shape
+    one, eps = u.dtype.type(1.0), u.dtype.type(EPSILON)
+    # work space made once: allocating it per sample cost as much as the arithmetic (serial loop)
+    u_hat = np.empty(N, dtype=u.dtype)
+    keys = u_hat.view(key_type.dtype)
+    scratch = np.empty(N, dtype=np.int32)
+    count = np.empty(256, dtype=np.int64)
+    for b in range(B):
+        ub = u[b]
+        for j in range(N):
+            ub[j] = prev_usage[b, j] + w[b, j] - prev_usage[b, j] * w[b, j]
+        for r in range(R):  # heads outermost: each pass over j vectorises
+            f = free_gates[b, r]
+            for j in range(N):
+                ub[j] *= one - f * wr[b, r, j]
+        for j in range(N):
+            u_hat[j] = eps + (one - eps) * ub[j]
+        order = phi[b]
+        _stable_order_kernel(keys, order, scratch, count)
+        g = gate[b, 0]
+        product = one  # prod of the sorted usages before this one
+        for k in range(N):
+            j = order[k]
+            alloc[b, j] = g * ((one - u_hat[j]) * product)
+            product *= u_hat[j]
+
+
+def _usage_allocation_backward(prev_usage, w, wr, free_gates, gate, u, phi, grad_u, has_grad_u,
+                               grad_alloc, has_grad_alloc, grad_prev_usage, grad_w, grad_wr,
+                               grad_free_gates, grad_gate):  # pragma: no cover - compiled
+    """Gradients of `_usage_allocation_forward` with respect to `prev_usage, w, wr, free_gates,
+    gate`, given those at `u` and `alloc` (each may be absent: `has_grad_*` False).
+
+    With `s` the sorted `u_hat` and `a_m = (1 - s_m) prod_{i<m} s_i`:
+    `d/ds_m = -g_m prod_{i<m} s_i + sum_{j>m} g_j a_j / s_m` (`s >= eps`, so the division is safe);
+    the retention's products over the other heads are built without dividing by `1 - f_r wr_r`.
+    """
+    B, R, N = wr.shape
+    one, zero, eps = u.dtype.type(1.0), u.dtype.type(0.0), u.dtype.type(EPSILON)
+    g = np.empty(N, dtype=u.dtype)  # total gradient at u_t
+    s = np.empty(N, dtype=u.dtype)
+    product = np.empty(N, dtype=u.dtype)
+    g_sorted = np.empty(N, dtype=u.dtype)
+    y = np.empty((R, N), dtype=u.dtype)
+    before = np.empty((R, N), dtype=u.dtype)
+    after = np.empty(N, dtype=u.dtype)
+    g_psi = np.empty(N, dtype=u.dtype)
+    for b in range(B):
+        for j in range(N):
+            g[j] = grad_u[b, j] if has_grad_u else zero
+        grad_g = zero
+        if has_grad_alloc:
+            gt = gate[b, 0]
+            p = one
+            for k in range(N):
+                j = phi[b, k]
+                s[k] = eps + (one - eps) * u[b, j]
+                product[k] = p
+                g_sorted[k] = grad_alloc[b, j]
+                grad_g += g_sorted[k] * ((one - s[k]) * p)
+                p *= s[k]
+            tail = zero  # sum_{j>m} g_j a_j, gate included
+            for k in range(N - 1, -1, -1):
+                ga = g_sorted[k] * gt
+                g[phi[b, k]] += (tail / s[k] - ga * product[k]) * (one - eps)
+                tail += ga * ((one - s[k]) * product[k])
+        grad_gate[b, 0] = grad_g
+        # u_t = q psi, q = u' + w - u' w, psi = prod_r y_r, y_r = 1 - f_r wr_r
+        for r in range(R):
+            f = free_gates[b, r]
+            for j in range(N):
+                y[r, j] = one - f * wr[b, r, j]
+        for j in range(N):
+            before[0, j] = one
+        for r in range(1, R):
+            for j in range(N):
+                before[r, j] = before[r - 1, j] * y[r - 1, j]
+        for j in range(N):
+            q = prev_usage[b, j] + w[b, j] - prev_usage[b, j] * w[b, j]
+            g_q = g[j] * (before[R - 1, j] * y[R - 1, j])
+            grad_prev_usage[b, j] = g_q * (one - w[b, j])
+            grad_w[b, j] = g_q * (one - prev_usage[b, j])
+            g_psi[j] = g[j] * q
+            after[j] = one
+        for r in range(R - 1, -1, -1):
+            f = free_gates[b, r]
+            acc = zero
+            for j in range(N):
+                g_y = g_psi[j] * before[r, j] * after[j]  # d psi / d y_r = prod_{r' != r} y_r'
+                grad_wr[b, r, j] = -g_y * f
+                acc -= g_y * wr[b, r, j]
+                after[j] *= y[r, j]
+            grad_free_gates[b, r] = acc
+
+
 def _compile(fn):
     """A cached, GIL-releasing Numba compilation of `fn` under its public name."""
     name = fn.__name__.lstrip("_")
@@ -238,9 +375,11 @@ def _compile(fn):
     return njit(fastmath=True, cache=True, nogil=True)(copy)
 
 
+_stable_order_kernel = _compile(_stable_order)  # called by the usage kernel (a global at compile time)
+
 KERNELS = {
     fn.__name__.lstrip("_"): _compile(fn)
     for fn in (_link_forward, _link_backward, _erase_write_forward, _erase_write_backward,
-               _sparse_mix_forward,
-               _sparse_mix_backward)
+               _sparse_mix_forward, _sparse_mix_backward, _usage_allocation_forward,
+               _usage_allocation_backward)
 }

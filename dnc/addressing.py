@@ -10,6 +10,7 @@ The temporal link matrix lives in `dnc.link`; this module holds everything else.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
@@ -222,6 +223,18 @@ def _usage_allocation_forward(prev_usage, prev_write_weights, prev_read_weights,
     return u, alloc, phi
 
 
+def _usage_allocation_kernel(prev_usage, prev_write_weights, prev_read_weights, free_gates, gate):
+    """`_usage_allocation_forward` by the fused Numba kernel (contiguous CPU tensors): `(u_t, gate
+    a_t, phi)`, with `phi` int32."""
+    u, alloc = torch.empty_like(prev_usage), torch.empty_like(prev_usage)
+    phi = torch.empty(prev_usage.shape, dtype=torch.int32)
+    key_type = np.empty(0, dtype=np.uint32 if prev_usage.element_size() == 4 else np.uint64)
+    _run("usage_allocation_forward", *(t.numpy() for t in (prev_usage, prev_write_weights, prev_read_weights,
+                                                           free_gates, gate)),
+         key_type, u.numpy(), alloc.numpy(), phi.numpy())
+    return u, alloc, phi
+
+
 class UsageAllocation(torch.autograd.Function):
     """`(u_{t-1}, w^w_{t-1}, w^r_{t-1}, f, g) -> (u_t, g a_t)`: retention, usage and allocation
     (eqs. 4-6) in one Function, with the gate `g = g^w g^a` of eq. 7 applied to the allocation.
@@ -238,16 +251,28 @@ class UsageAllocation(torch.autograd.Function):
     @staticmethod
     def forward(ctx, prev_usage, prev_write_weights, prev_read_weights, free_gates, gate):
         ctx.set_materialize_grads(False)
-        u, alloc, phi = _usage_allocation_forward(prev_usage, prev_write_weights, prev_read_weights,
-                                                  free_gates, gate)
-        ctx.save_for_backward(prev_usage, prev_write_weights, prev_read_weights, free_gates, gate, u,
-                              phi.to(torch.int32))
+        ctx.kernels = _use_kernels(prev_usage)
+        if ctx.kernels:
+            args = [t.detach().contiguous() for t in (prev_usage, prev_write_weights, prev_read_weights,
+                                                      free_gates, gate)]
+            u, alloc, phi = _usage_allocation_kernel(*args)
+        else:
+            args = (prev_usage, prev_write_weights, prev_read_weights, free_gates, gate)
+            u, alloc, phi = _usage_allocation_forward(*args)
+            phi = phi.to(torch.int32)
+        ctx.save_for_backward(*args, u, phi)
         return u, alloc
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_u, grad_alloc):
         u_prev, w, wr, f, gate, u, phi = ctx.saved_tensors
+        if ctx.kernels:
+            outs = [torch.empty_like(t) for t in (u_prev, w, wr, f, gate)]
+            given = [(g.contiguous(), True) if g is not None else (u, False) for g in (grad_u, grad_alloc)]
+            _run("usage_allocation_backward", *(t.numpy() for t in (u_prev, w, wr, f, gate, u, phi)),
+                 given[0][0].numpy(), given[0][1], given[1][0].numpy(), given[1][1], *(o.numpy() for o in outs))
+            return tuple(o if need else None for o, need in zip(outs, ctx.needs_input_grad, strict=True))
         phi = phi.long()
         grad_gate = None
         g = torch.zeros_like(u) if grad_u is None else grad_u.clone()  # total gradient at u_t
@@ -306,6 +331,9 @@ def usage_allocation(
     w = prev_write_weights.detach() if stop_gradient else prev_write_weights
     if torch.is_grad_enabled():
         return UsageAllocation.apply(prev_usage, w, prev_read_weights, free_gates, gate)
+    if _use_kernels(prev_usage):
+        args = [t.contiguous() for t in (prev_usage, w, prev_read_weights, free_gates, gate)]
+        return _usage_allocation_kernel(*args)[:2]
     return _usage_allocation_forward(prev_usage, w, prev_read_weights, free_gates, gate)[:2]
 
 

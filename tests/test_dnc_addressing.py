@@ -407,6 +407,35 @@ def test_torch_fallbacks_of_the_fused_functions(g, monkeypatch):
     index = torch.stack([torch.randperm(N, generator=g)[:3] for _ in range(B * N)]).view(B, N, 3)
     wr = simplex(g, B, R, N).requires_grad_()
     assert torch.autograd.gradcheck(lambda v, w: Lk.sparse_directional_weights(v, index, w), (values, wr))
+    ua_in = tuple(t.requires_grad_() for t in usage_allocation_inputs(g, N))
+    for a, b in zip(A.usage_allocation(*ua_in), usage_allocation_reference(*ua_in), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    assert torch.autograd.gradcheck(A.UsageAllocation.apply, ua_in)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_usage_allocation_kernel_sorts_as_a_stable_sort(g, dtype):
+    """The kernel's radix sort on the floats' bits gives `torch.sort(stable=True)`'s permutation,
+    ties (empty slots, equal usages) in slot order, and the torch code's allocation."""
+    n = 300  # more than one radix digit's worth of slots
+    u_prev = torch.rand(4, n, generator=g, dtype=torch.float64).to(dtype)
+    u_prev[0] = 0.0  # an empty memory: every usage ties
+    u_prev[1, ::3] = 0.5  # ties among used slots
+    u_prev[2, 1::2] = torch.nextafter(u_prev[2, ::2], torch.ones((), dtype=dtype))  # one bit apart
+    u_prev[3, :5] = 1.0
+    zeros = torch.zeros(4, n, dtype=dtype)
+    args = (u_prev, zeros, torch.zeros(4, 1, n, dtype=dtype), torch.zeros(4, 1, dtype=dtype),
+            torch.ones(4, 1, dtype=dtype))
+    u, alloc, phi = A._usage_allocation_kernel(*args)
+    u_t, alloc_t, phi_t = A._usage_allocation_forward(*args)
+    assert phi.dtype == torch.int32
+    torch.testing.assert_close(phi.long(), phi_t, rtol=0, atol=0)
+    torch.testing.assert_close(phi.long(), torch.sort(A.EPSILON + (1 - A.EPSILON) * u_prev, dim=-1, stable=True)[1],
+                               rtol=0, atol=0)
+    torch.testing.assert_close(u, u_t, rtol=0, atol=0)
+    torch.testing.assert_close(alloc, alloc_t)
+    assert torch.equal(phi[0], torch.arange(n, dtype=torch.int32))  # an empty memory: slot order
+    assert alloc[0, 0] > 0.99 and alloc[0, 1:].sum() < 0.01  # the first free slot takes the write
 
 
 # -- the fused Functions of the DNC step ------------------------------------------------------
