@@ -117,22 +117,31 @@ class WeightedContent(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad):
-        memory, keys, strengths, scale, similarity, memory_norm, key_norm = ctx.saved_tensors
-        weighting = torch.softmax(similarity * strengths.unsqueeze(-1), dim=-1)  # (B, H, N)
-        grad_scale = (grad * weighting).sum(-1)
-        grad_w = grad * scale.unsqueeze(-1)
-        grad_z = weighting * (grad_w - (grad_w * weighting).sum(-1, keepdim=True))  # softmax backward
-        grad_strengths = (grad_z * similarity).sum(-1)
-        grad_sim = grad_z.mul_(strengths.unsqueeze(-1))
-        # cosine similarity: dot / denominator
-        grad_dot = grad_sim.div_(key_norm.unsqueeze(2) * memory_norm.unsqueeze(1) + EPSILON)  # (B, H, N)
-        grad_den = -grad_dot * similarity
-        scale_k = (grad_den * memory_norm.unsqueeze(1)).sum(-1) / key_norm  # (B, H)
-        grad_keys = torch.bmm(grad_dot, memory).addcmul_(keys, scale_k.unsqueeze(-1))
-        scale_m = (grad_den * key_norm.unsqueeze(2)).sum(1) / memory_norm  # (B, N)
+        memory, keys, *rest = ctx.saved_tensors
+        grad_dot, scale_m, grad_keys, grad_strengths, grad_scale = _content_backward(grad, memory, keys, *rest)
         grad_memory = torch.bmm(grad_dot.transpose(1, 2), keys)  # (B, N, W)
         grad_memory.addcmul_(memory, scale_m.unsqueeze(-1))
         return grad_memory, grad_keys, grad_strengths, grad_scale
+
+
+def _content_backward(grad, memory, keys, strengths, scale, similarity, memory_norm, key_norm):
+    """The backward of `_content_forward` up to the memory: given the gradient `[B, H, N]` at
+    `scale * C(M, k, beta)`, returns `(grad_dot [B, H, N], scale_m [B, N], grad_keys [B, H, W],
+    grad_strengths [B, H], grad_scale [B, H])`, where the memory's gradient is
+    `grad_dot^T k + M * scale_m` (left to the caller, which may add more to the same product)."""
+    weighting = torch.softmax(similarity * strengths.unsqueeze(-1), dim=-1)  # (B, H, N)
+    grad_scale = (grad * weighting).sum(-1)
+    grad_w = grad * scale.unsqueeze(-1)
+    grad_z = weighting * (grad_w - (grad_w * weighting).sum(-1, keepdim=True))  # softmax backward
+    grad_strengths = (grad_z * similarity).sum(-1)
+    grad_sim = grad_z.mul_(strengths.unsqueeze(-1))
+    # cosine similarity: dot / denominator
+    grad_dot = grad_sim.div_(key_norm.unsqueeze(2) * memory_norm.unsqueeze(1) + EPSILON)  # (B, H, N)
+    grad_den = -grad_dot * similarity
+    scale_k = (grad_den * memory_norm.unsqueeze(1)).sum(-1) / key_norm  # (B, H)
+    grad_keys = torch.bmm(grad_dot, memory).addcmul_(keys, scale_k.unsqueeze(-1))
+    scale_m = (grad_den * key_norm.unsqueeze(2)).sum(1) / memory_norm  # (B, N)
+    return grad_dot, scale_m, grad_keys, grad_strengths, grad_scale
 
 
 def weighted_content(
@@ -149,6 +158,58 @@ def weighted_content(
     if torch.is_grad_enabled():
         return WeightedContent.apply(memory, keys, strengths, scale)
     return _content_forward(memory, keys, strengths, scale)[0]
+
+
+class WeightedRead(torch.autograd.Function):
+    """`(M_t, k^r, beta^r, pi_c, d) -> (w^r_t, r_t)`: the read weightings `w^r_t = d + pi_c
+    C(M_t, k^r, beta^r)` (eq. 12, `d = pi_b b_t + pi_f f_t` its directional part, eq. 11) and the
+    read vectors `r_t = w^r_t M_t` (eq. 13) in one Function.
+
+    The same values as `d + weighted_content(...)` and `read`. Together, the memory's gradient from
+    the content weighting and from the read comes out of one product (`[B, N, 2R] x [B, 2R, W]`)
+    where autograd would make two `[B, N, W]` tensors and add them. Saves what `WeightedContent`
+    saves plus `w^r_t` (the state's own tensor, which the read saves anyway).
+    """
+
+    @staticmethod
+    def forward(ctx, memory, keys, strengths, scale, directional):
+        ctx.set_materialize_grads(False)
+        out, similarity, memory_norm, key_norm = _content_forward(memory, keys, strengths, scale)
+        read_weights = out.add_(directional)
+        ctx.save_for_backward(memory, keys, strengths, scale, similarity, memory_norm, key_norm, read_weights)
+        return read_weights, torch.bmm(read_weights, memory)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_read_weights, grad_read):
+        memory, keys, strengths, scale, similarity, memory_norm, key_norm, read_weights = ctx.saved_tensors
+        if grad_read is None:
+            grad_read = torch.zeros_like(keys)
+        grad = torch.bmm(grad_read, memory.transpose(1, 2))  # (B, R, N): the read's part, then the rest
+        if grad_read_weights is not None:
+            grad.add_(grad_read_weights)
+        grad_dot, scale_m, grad_keys, grad_strengths, grad_scale = _content_backward(
+            grad, memory, keys, strengths, scale, similarity, memory_norm, key_norm)
+        # grad_M = grad_dot^T k + (w^r)^T grad_r + M * scale_m, the first two as one product
+        grad_memory = torch.bmm(torch.cat([grad_dot, read_weights], 1).transpose(1, 2), torch.cat([keys, grad_read], 1))
+        grad_memory.addcmul_(memory, scale_m.unsqueeze(-1))
+        return grad_memory, grad_keys, grad_strengths, grad_scale, grad
+
+
+def weighted_read(
+    memory: torch.Tensor, keys: torch.Tensor, strengths: torch.Tensor, scale: torch.Tensor, directional: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`WeightedRead`: `(w^r_t [B, R, N], r_t [B, R, W])`, the same values as `w = directional +
+    weighted_content(memory, keys, strengths, scale)` and `read(memory, w)`.
+
+    Args:
+      memory: `[B, N, W]` `M_t`; keys: `[B, R, W]`; strengths, scale (`pi_c`): `[B, R]`;
+      directional: `[B, R, N]` `pi_b b_t + pi_f f_t`.
+    """
+    if torch.is_grad_enabled():
+        return WeightedRead.apply(memory, keys, strengths, scale, directional)
+    read_weights = _content_forward(memory, keys, strengths, scale)[0].add_(directional)
+    return read_weights, torch.bmm(read_weights, memory)
 
 
 def retention(free_gates: torch.Tensor, prev_read_weights: torch.Tensor) -> torch.Tensor:
@@ -373,6 +434,31 @@ def erase_and_write(
     return memory * (1.0 - w * erase.unsqueeze(1)) + w * write_vector.unsqueeze(1)
 
 
+def _erase_and_write_forward(m, w, e, v):
+    """`erase_and_write` on detached, contiguous tensors: one Numba pass on the CPU, else torch."""
+    if _use_kernels(m):
+        out = torch.empty_like(m)
+        _run("erase_write_forward", m.numpy(), w.numpy(), e.numpy(), v.numpy(), out.numpy())
+        return out
+    return torch.addcmul(m, w.unsqueeze(-1), v.unsqueeze(1) - e.unsqueeze(1) * m)
+
+
+def _erase_and_write_backward(m, w, e, v, grad):
+    """The gradients of `erase_and_write` at `(M_{t-1}, w, e, v)` given `grad [B, N, W]` at `M_t`."""
+    grad = grad.contiguous()
+    if _use_kernels(m):
+        outs = [torch.empty_like(m), torch.empty_like(w), torch.empty_like(e), torch.empty_like(v)]
+        _run("erase_write_backward", m.numpy(), w.numpy(), e.numpy(), v.numpy(), grad.numpy(),
+             *(o.numpy() for o in outs))
+        return tuple(outs)
+    gw = grad * w.unsqueeze(-1)  # (B, N, W)
+    grad_m = grad - gw * e.unsqueeze(1)
+    grad_w = (grad * (v.unsqueeze(1) - e.unsqueeze(1) * m)).sum(-1)
+    grad_e = -(gw * m).sum(1)
+    grad_v = gw.sum(1)
+    return grad_m, grad_w, grad_e, grad_v
+
+
 class EraseAndWrite(torch.autograd.Function):
     """`erase_and_write` with a fused backward that saves only `M_{t-1}` and the small vectors.
 
@@ -384,30 +470,64 @@ class EraseAndWrite(torch.autograd.Function):
     def forward(ctx, memory, write_weights, erase, write_vector):
         args = [t.detach().contiguous() for t in (memory, write_weights, erase, write_vector)]
         ctx.save_for_backward(*args)
-        ctx.kernels = _use_kernels(memory)
-        if ctx.kernels:
-            out = torch.empty_like(args[0])
-            _run("erase_write_forward", *(t.numpy() for t in args), out.numpy())
-            return out
-        m, w, e, v = args
-        return torch.addcmul(m, w.unsqueeze(-1), v.unsqueeze(1) - e.unsqueeze(1) * m)
+        return _erase_and_write_forward(*args)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad):
-        m, w, e, v = ctx.saved_tensors
-        grad = grad.contiguous()
-        if ctx.kernels:
-            outs = [torch.empty_like(m), torch.empty_like(w), torch.empty_like(e), torch.empty_like(v)]
-            _run("erase_write_backward", m.numpy(), w.numpy(), e.numpy(), v.numpy(), grad.numpy(),
-                                             *(o.numpy() for o in outs))
-            return tuple(outs)
-        gw = grad * w.unsqueeze(-1)  # (B, N, W)
-        grad_m = grad - gw * e.unsqueeze(1)
-        grad_w = (grad * (v.unsqueeze(1) - e.unsqueeze(1) * m)).sum(-1)
-        grad_e = -(gw * m).sum(1)
-        grad_v = gw.sum(1)
-        return grad_m, grad_w, grad_e, grad_v
+        return _erase_and_write_backward(*ctx.saved_tensors, grad)
+
+
+class WeightedWrite(torch.autograd.Function):
+    """`(M_{t-1}, k^w, beta^w, s, a, e, v) -> (w^w_t, M_t)`: the write weighting `w^w_t = a + s
+    C(M_{t-1}, k^w, beta^w)` (eq. 7, with `a = g^w g^a a_t` and `s = g^w (1 - g^a)`) and the
+    erase-and-write (eq. 8) in one Function.
+
+    The same values as `a + weighted_content(...)` and `EraseAndWrite` (the same kernel, so a
+    memory replayed by `EraseAndWrite` is bit for bit this one's). Together, the content weighting's
+    part of the gradient at `M_{t-1}` is added into the erase-and-write's, where autograd would make
+    a second `[B, N, W]` tensor and add them. Saves what the two save.
+    """
+
+    @staticmethod
+    def forward(ctx, memory, keys, strengths, scale, allocation, erase, write_vector):
+        ctx.set_materialize_grads(False)
+        out, similarity, memory_norm, key_norm = _content_forward(memory, keys, strengths, scale)
+        write_weights = out.squeeze(1).add_(allocation)  # (B, N)
+        m, e, v = (t.detach().contiguous() for t in (memory, erase, write_vector))
+        ctx.save_for_backward(m, keys, strengths, scale, similarity, memory_norm, key_norm, write_weights, e, v)
+        return write_weights, _erase_and_write_forward(m, write_weights, e, v)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_write_weights, grad_memory):
+        memory, keys, strengths, scale, similarity, memory_norm, key_norm, w, e, v = ctx.saved_tensors
+        if grad_memory is None:
+            grad_memory = torch.zeros_like(memory)
+        grad_m, grad_w, grad_e, grad_v = _erase_and_write_backward(memory, w, e, v, grad_memory)
+        if grad_write_weights is not None:
+            grad_w.add_(grad_write_weights)
+        grad_dot, scale_m, grad_keys, grad_strengths, grad_scale = _content_backward(
+            grad_w.unsqueeze(1), memory, keys, strengths, scale, similarity, memory_norm, key_norm)
+        # grad_M = (erase-and-write's) + grad_dot^T k + M * scale_m
+        grad_m.addcmul_(grad_dot.transpose(1, 2), keys).addcmul_(memory, scale_m.unsqueeze(-1))
+        return grad_m, grad_keys, grad_strengths, grad_scale, grad_w, grad_e, grad_v
+
+
+def weighted_write(memory, keys, strengths, scale, allocation, erase, write_vector):
+    """`WeightedWrite`: `(w^w_t [B, N], M_t [B, N, W])`, the same values as `w = allocation +
+    weighted_content(memory, keys, strengths, scale).squeeze(1)` and `fused_erase_and_write(memory,
+    w, erase, write_vector)`.
+
+    Args:
+      memory: `[B, N, W]` `M_{t-1}`; keys: `[B, 1, W]`; strengths, scale: `[B, 1]`; allocation:
+      `[B, N]` (gated); erase, write_vector: `[B, W]`.
+    """
+    if torch.is_grad_enabled():
+        return WeightedWrite.apply(memory, keys, strengths, scale, allocation, erase, write_vector)
+    write_weights = _content_forward(memory, keys, strengths, scale)[0].squeeze(1).add_(allocation)
+    args = [t.contiguous() for t in (memory, write_weights, erase, write_vector)]
+    return write_weights, _erase_and_write_forward(*args)
 
 
 def fused_erase_and_write(memory, write_weights, erase, write_vector):

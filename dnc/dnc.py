@@ -273,8 +273,12 @@ class DNC(nn.Module):
             # (on the memory before the write) comes scaled by its gate
             u, alloc = A.usage_allocation(s.usage, s.write_weights, s.read_weights, io["free_gates"], g_w * g_a,
                                           self.stop_usage_gradient)
-            content = A.weighted_content(s.memory, io["write_key"], io["write_strength"], g_w * (1.0 - g_a))
-            ww = alloc + content.squeeze(1)
+            scale = g_w * (1.0 - g_a)
+            if not in_place:  # 7, 8. with the erase and write, one Function
+                ww, memory = A.weighted_write(s.memory, io["write_key"], io["write_strength"], scale, alloc,
+                                              io["erase"], io["write_vector"])
+            else:
+                ww = alloc + A.weighted_content(s.memory, io["write_key"], io["write_strength"], scale).squeeze(1)
         else:
             # 4-6. retention, usage, allocation
             psi = A.retention(io["free_gates"], s.read_weights)
@@ -284,7 +288,8 @@ class DNC(nn.Module):
             c_w = A.content_weighting(s.memory, io["write_key"], io["write_strength"]).squeeze(1)
             ww = A.write_weighting(alloc, c_w, g_a, g_w)
         # 8. erase and write
-        memory = self._erase_and_write(in_place)(s.memory, ww, io["erase"], io["write_vector"])
+        if not fused or in_place:
+            memory = self._erase_and_write(in_place)(s.memory, ww, io["erase"], io["write_vector"])
         if tape is not None:
             tape.record(t, memory, ww, io["erase"], io["write_vector"])
         # 9, 11. link (with the previous precedence) and directional weightings; in the fused
@@ -310,14 +315,14 @@ class DNC(nn.Module):
                 directional = pi_b.unsqueeze(-1) * bwd + pi_f.unsqueeze(-1) * fwd
         # 10. precedence
         prec = A.precedence(s.precedence, ww)
-        # 12. read weighting, content on the memory after the write
+        # 12, 13. read weighting (content on the memory after the write) and read vectors; in the
+        # fused variants one Function
         if fused:
-            wr = directional + A.weighted_content(memory, io["read_keys"], io["read_strengths"], pi_c)
+            wr, r = A.weighted_read(memory, io["read_keys"], io["read_strengths"], pi_c, directional)
         else:
             c_r = A.content_weighting(memory, io["read_keys"], io["read_strengths"])
             wr = A.read_weighting(bwd, c_r, fwd, io["read_modes"])
-        # 13. read vectors
-        r = A.read(memory, wr)
+            r = A.read(memory, wr)
         # 14. the output layer's input [h_t ; flatten(r_t)] (the layer itself runs in step/forward)
         return torch.cat([h, r.reshape(B, -1)], dim=-1), DNCState(h, c, r, memory, u, prec, ww, wr, link, link_index)
 

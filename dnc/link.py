@@ -28,7 +28,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 try:  # fused CPU kernels; without Numba the dense link uses batched torch operations
-    from . import _link_kernels as _kernels
+    from . import _kernels
 except ImportError:  # pragma: no cover
     _kernels = None
 
@@ -176,7 +176,9 @@ def _run(name: str, *args) -> None:
     """Run kernel `name` on `args` (numpy arrays with the batch first, and scalars).
 
     With `torch.get_num_threads() > 1` and a large first array, the batch is split into that many
-    contiguous parts that run at once on Python threads (the kernels release the GIL).
+    contiguous parts that run at once (the kernels release the GIL): the first on the calling
+    thread, the others on a pool's threads. (Handing every part to the pool and waiting cost
+    about 0.15 ms per call more: a 0.1 ms erase-and-write took 0.27 ms.)
     """
     global _POOL, _POOL_SIZE
     kernel = _kernels.KERNELS[name]
@@ -185,17 +187,19 @@ def _run(name: str, *args) -> None:
     if threads < 2 or big.size < PARALLEL_MIN_ELEMENTS:
         kernel(*args)
         return
-    if _POOL is None or _POOL_SIZE != threads:
+    if _POOL is None or _POOL_SIZE != threads - 1:
         if _POOL is not None:
             _POOL.shutdown(wait=True)
-        _POOL, _POOL_SIZE = ThreadPoolExecutor(threads, thread_name_prefix="dnc-kernel"), threads
+        _POOL, _POOL_SIZE = ThreadPoolExecutor(threads - 1, thread_name_prefix="dnc-kernel"), threads - 1
     bounds = np.linspace(0, big.shape[0], threads + 1).astype(int)
-    futures = []
-    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
-        part = [a[lo:hi] if isinstance(a, np.ndarray) and a.shape[0] == big.shape[0] else a for a in args]
-        futures.append(_POOL.submit(kernel, *part))
-    for f in futures:
-        f.result()
+    parts = [[a[lo:hi] if isinstance(a, np.ndarray) and a.shape[0] == big.shape[0] else a for a in args]
+             for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+    futures = [_POOL.submit(kernel, *part) for part in parts[1:]]
+    try:
+        kernel(*parts[0])
+    finally:
+        for f in futures:
+            f.result()
 
 
 def dense_link(prev_link, write_weights, prev_precedence, prev_read_weights):

@@ -407,6 +407,12 @@ def test_torch_fallbacks_of_the_fused_functions(g, monkeypatch):
     index = torch.stack([torch.randperm(N, generator=g)[:3] for _ in range(B * N)]).view(B, N, 3)
     wr = simplex(g, B, R, N).requires_grad_()
     assert torch.autograd.gradcheck(lambda v, w: Lk.sparse_directional_weights(v, index, w), (values, wr))
+    wr_in = tuple(t.requires_grad_() for t in (randn(g, B, N, W), randn(g, B, R, W), 1 + rand(g, B, R), rand(g, B, R),
+                                               simplex(g, B, R, N)))
+    assert torch.autograd.gradcheck(A.WeightedRead.apply, wr_in)
+    ww_in = tuple(t.requires_grad_() for t in (randn(g, B, N, W), randn(g, B, 1, W), 1 + rand(g, B, 1), rand(g, B, 1),
+                                               simplex(g, B, N), rand(g, B, W), randn(g, B, W)))
+    assert torch.autograd.gradcheck(A.WeightedWrite.apply, ww_in)
     ua_in = tuple(t.requires_grad_() for t in usage_allocation_inputs(g, N))
     for a, b in zip(A.usage_allocation(*ua_in), usage_allocation_reference(*ua_in), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
@@ -457,6 +463,63 @@ def test_weighted_content_matches_and_gradcheck(g):
     one = (M, keys[:, :1].detach().requires_grad_(), beta[:, :1].detach().requires_grad_(),
            scale[:, :1].detach().requires_grad_())
     assert torch.autograd.gradcheck(A.WeightedContent.apply, one)
+
+
+def test_weighted_read_matches_and_gradcheck(g):
+    """`WeightedRead` (eqs. 12 and 13 in one Function) against `directional + weighted_content` and
+    `read`: values, gradients of each output alone and of both, and `gradcheck`."""
+    M, keys = randn(g, B, N, W), randn(g, B, R, W)
+    M[0, 2] = 0.0  # an empty slot
+    beta, scale, directional = 1 + 3 * rand(g, B, R), rand(g, B, R), 0.5 * simplex(g, B, R, N)
+    inputs = tuple(t.requires_grad_() for t in (M, keys, beta, scale, directional))
+
+    def plain(M, keys, beta, scale, directional):
+        w = directional + scale.unsqueeze(-1) * A.content_weighting(M, keys, beta)
+        return w, A.read(M, w)
+
+    got, want = A.weighted_read(*inputs), plain(*inputs)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    with torch.no_grad():
+        for a, b in zip(A.weighted_read(*inputs), want, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    weights = (randn(g, B, R, N), randn(g, B, R, W))
+    for use in ((0,), (1,), (0, 1)):  # only w^r_t used, only r_t, both
+        grads = [torch.autograd.grad(sum((out[i] * weights[i]).sum() for i in use), inputs, retain_graph=True)
+                 for out in (got, want)]
+        for a, b in zip(*grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert torch.autograd.gradcheck(A.WeightedRead.apply, inputs)
+
+
+def test_weighted_write_matches_and_gradcheck(g):
+    """`WeightedWrite` (eqs. 7 and 8 in one Function) against `allocation + weighted_content` and
+    `erase_and_write`: values, gradients of each output alone and of both, and `gradcheck`."""
+    M, key = randn(g, B, N, W), randn(g, B, 1, W)
+    M[0, 2] = 0.0  # an empty slot
+    beta, scale = 1 + 3 * rand(g, B, 1), 0.5 * rand(g, B, 1)
+    alloc, erase, vector = 0.4 * simplex(g, B, N), rand(g, B, W), randn(g, B, W)
+    inputs = tuple(t.requires_grad_() for t in (M, key, beta, scale, alloc, erase, vector))
+
+    def plain(M, key, beta, scale, alloc, erase, vector):
+        w = alloc + scale * A.content_weighting(M, key, beta).squeeze(1)
+        return w, A.erase_and_write(M, w, erase, vector)
+
+    got, want = A.weighted_write(*inputs), plain(*inputs)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    with torch.no_grad():
+        for a, b in zip(A.weighted_write(*inputs), want, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    # the memory a tape replays with EraseAndWrite is bit for bit the one written here
+    assert torch.equal(A.fused_erase_and_write(M, got[0], erase, vector), got[1])
+    weights = (randn(g, B, N), randn(g, B, N, W))
+    for use in ((0,), (1,), (0, 1)):  # only w^w_t used, only M_t, both
+        grads = [torch.autograd.grad(sum((out[i] * weights[i]).sum() for i in use), inputs, retain_graph=True,
+                                     allow_unused=True) for out in (got, want)]
+        for a, b, x in zip(*grads, inputs, strict=True):  # unused by the plain code: zero here
+            torch.testing.assert_close(a, torch.zeros_like(x) if b is None else b, rtol=1e-10, atol=1e-12)
+    assert torch.autograd.gradcheck(A.WeightedWrite.apply, inputs)
 
 
 def usage_allocation_inputs(g, n):
