@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 import torch.nn as nn
+from torch.autograd.function import once_differentiable
 
 from . import addressing as A
 from . import link as Lk
@@ -127,6 +128,109 @@ def _initial_link_index(batch: int, slots: int, k: int, device) -> torch.Tensor:
     return torch.arange(k, dtype=torch.int32, device=device).expand(batch, slots, k).contiguous()
 
 
+INTERFACE_PARTS = ("read_keys", "read_strengths", "write_key", "write_strength", "erase", "write_vector",
+                   "free_gates", "allocation_gate", "write_gate", "read_modes", "write_allocation_gate",
+                   "write_content_gate")
+"""The names `squash_interface` returns, in `SquashedInterface`'s order of outputs."""
+
+
+def _interface_sizes(read_heads: int, memory_width: int) -> list[int]:
+    """The widths of `k^r, beta^r, k^w, beta^w, e, v, f, g^a, g^w, pi` in `xi` (eq. 2)."""
+    R, W = read_heads, memory_width
+    return [R * W, R, W, 1, W, W, R, 1, 1, 3 * R]
+
+
+def squash_interface(xi: torch.Tensor, read_heads: int, memory_width: int) -> dict[str, torch.Tensor]:
+    """The interface parameters (eq. 2) from `xi [B, R*W + 3W + 5R + 3]`, and the two gates of eq. 7,
+    `write_allocation_gate = g^w g^a` and `write_content_gate = g^w (1 - g^a)`."""
+    B, R, W = xi.shape[0], read_heads, memory_width
+    k_r, b_r, k_w, b_w, e, v, f, g_a, g_w, pi = torch.split(xi, _interface_sizes(R, W), dim=-1)
+    allocation_gate, write_gate = torch.sigmoid(g_a), torch.sigmoid(g_w)  # (B, 1) each
+    return dict(
+        read_keys=k_r.reshape(B, R, W),  # linear
+        read_strengths=A.oneplus(b_r),  # (B, R)
+        write_key=k_w.reshape(B, 1, W),  # linear
+        write_strength=A.oneplus(b_w),  # (B, 1)
+        erase=torch.sigmoid(e),  # (B, W)
+        write_vector=v,  # (B, W), linear
+        free_gates=torch.sigmoid(f),  # (B, R)
+        allocation_gate=allocation_gate,
+        write_gate=write_gate,
+        read_modes=torch.softmax(pi.reshape(B, R, 3), dim=-1),  # (B, R, 3): backward, content, forward
+        write_allocation_gate=write_gate * allocation_gate,
+        write_content_gate=write_gate * (1.0 - allocation_gate),
+    )
+
+
+class SquashedInterface(torch.autograd.Function):
+    """`squash_interface` as one Function: `(xi, R, W) -> ` the parts in `INTERFACE_PARTS` order.
+
+    The same values; one graph node where autograd makes about eighteen (the split, the views,
+    six squashing functions, the softmax and the gates' products), which at the DNC's sizes cost
+    more in bookkeeping than in arithmetic. Saves `xi` only; the backward recomputes the squashed
+    values it needs. The linear parts are returned as copies (not views of `xi`).
+    """
+
+    @staticmethod
+    def forward(ctx, xi, read_heads, memory_width):
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(xi)
+        ctx.sizes = (read_heads, memory_width)
+        parts = squash_interface(xi, read_heads, memory_width)
+        for name in ("read_keys", "write_key", "write_vector"):
+            parts[name] = parts[name].clone(memory_format=torch.contiguous_format)
+        return tuple(parts[name] for name in INTERFACE_PARTS)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, *grads):
+        (xi,) = ctx.saved_tensors
+        R, W = ctx.sizes
+        B = xi.shape[0]
+        g = dict(zip(INTERFACE_PARTS, grads, strict=True))
+        sizes = _interface_sizes(R, W)
+        raw = torch.split(xi, sizes, dim=-1)
+        grad_xi = torch.zeros_like(xi)
+        out = torch.split(grad_xi, sizes, dim=-1)  # views: filling them fills grad_xi
+
+        def sigmoid_grad(i, grad):  # d sigmoid(x) = s (1 - s)
+            s = torch.sigmoid(raw[i])
+            out[i].copy_(grad * s * (1.0 - s))
+
+        if g["read_keys"] is not None:
+            out[0].copy_(g["read_keys"].reshape(B, R * W))
+        if g["read_strengths"] is not None:  # d oneplus(x) = sigmoid(x)
+            out[1].copy_(g["read_strengths"] * torch.sigmoid(raw[1]))
+        if g["write_key"] is not None:
+            out[2].copy_(g["write_key"].reshape(B, W))
+        if g["write_strength"] is not None:
+            out[3].copy_(g["write_strength"] * torch.sigmoid(raw[3]))
+        if g["erase"] is not None:
+            sigmoid_grad(4, g["erase"])
+        if g["write_vector"] is not None:
+            out[5].copy_(g["write_vector"])
+        if g["free_gates"] is not None:
+            sigmoid_grad(6, g["free_gates"])
+        # the gates, directly and through g^w g^a and g^w (1 - g^a)
+        g_a, g_w = torch.sigmoid(raw[7]), torch.sigmoid(raw[8])
+        grad_a, grad_w = g["allocation_gate"], g["write_gate"]
+        grad_a = torch.zeros_like(g_a) if grad_a is None else grad_a.clone()
+        grad_w = torch.zeros_like(g_w) if grad_w is None else grad_w.clone()
+        if g["write_allocation_gate"] is not None:
+            grad_a.addcmul_(g["write_allocation_gate"], g_w)
+            grad_w.addcmul_(g["write_allocation_gate"], g_a)
+        if g["write_content_gate"] is not None:
+            grad_a.addcmul_(g["write_content_gate"], g_w, value=-1.0)
+            grad_w.addcmul_(g["write_content_gate"], 1.0 - g_a)
+        out[7].copy_(grad_a * g_a * (1.0 - g_a))
+        out[8].copy_(grad_w * g_w * (1.0 - g_w))
+        if g["read_modes"] is not None:  # softmax over the three modes
+            pi = torch.softmax(raw[9].reshape(B, R, 3), dim=-1)
+            grad_pi = g["read_modes"]
+            out[9].copy_((pi * (grad_pi - (grad_pi * pi).sum(-1, keepdim=True))).reshape(B, 3 * R))
+        return grad_xi, None, None
+
+
 class DNC(nn.Module):
     """A Differentiable Neural Computer with an LSTM controller.
 
@@ -224,23 +328,13 @@ class DNC(nn.Module):
 
     # -- interface ----------------------------------------------------------------------------
     def split_interface(self, xi: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Split `xi [B, R*W + 3W + 5R + 3]` into the named, squashed interface parameters (eq. 2)."""
-        B = xi.shape[0]
-        W, R = self.memory_width, self.read_heads
-        sizes = [R * W, R, W, 1, W, W, R, 1, 1, 3 * R]
-        k_r, b_r, k_w, b_w, e, v, f, g_a, g_w, pi = torch.split(xi, sizes, dim=-1)
-        return dict(
-            read_keys=k_r.reshape(B, R, W),  # linear
-            read_strengths=A.oneplus(b_r),  # (B, R)
-            write_key=k_w.reshape(B, 1, W),  # linear
-            write_strength=A.oneplus(b_w),  # (B, 1)
-            erase=torch.sigmoid(e),  # (B, W)
-            write_vector=v,  # (B, W), linear
-            free_gates=torch.sigmoid(f),  # (B, R)
-            allocation_gate=torch.sigmoid(g_a),  # (B, 1)
-            write_gate=torch.sigmoid(g_w),  # (B, 1)
-            read_modes=torch.softmax(pi.reshape(B, R, 3), dim=-1),  # (B, R, 3): backward, content, forward
-        )
+        """Split `xi [B, R*W + 3W + 5R + 3]` into the named, squashed interface parameters (eq. 2)
+        and the two gates of eq. 7 (`squash_interface`; in the fused variants with autograd, the
+        same values by one Function, `SquashedInterface`)."""
+        if self.fused and torch.is_grad_enabled():
+            parts = SquashedInterface.apply(xi, self.read_heads, self.memory_width)
+            return dict(zip(INTERFACE_PARTS, parts, strict=True))
+        return squash_interface(xi, self.read_heads, self.memory_width)
 
     # -- one step -------------------------------------------------------------------------------
     def _erase_and_write(self, in_place: bool):
@@ -271,9 +365,9 @@ class DNC(nn.Module):
         if fused:
             # 4-7. retention, usage and allocation in one Function; the write content weighting
             # (on the memory before the write) comes scaled by its gate
-            u, alloc = A.usage_allocation(s.usage, s.write_weights, s.read_weights, io["free_gates"], g_w * g_a,
-                                          self.stop_usage_gradient)
-            scale = g_w * (1.0 - g_a)
+            u, alloc = A.usage_allocation(s.usage, s.write_weights, s.read_weights, io["free_gates"],
+                                          io["write_allocation_gate"], self.stop_usage_gradient)
+            scale = io["write_content_gate"]
             if not in_place:  # 7, 8. with the erase and write, one Function
                 ww, memory = A.weighted_write(s.memory, io["write_key"], io["write_strength"], scale, alloc,
                                               io["erase"], io["write_vector"])

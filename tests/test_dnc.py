@@ -41,6 +41,27 @@ def test_interface_size_is_471_for_the_thesis_memory():
     assert make().interface_size == R * W + 3 * W + 5 * R + 3
 
 
+def test_squashed_interface_matches_the_plain_split_and_gradcheck():
+    """`SquashedInterface` (one Function) against `squash_interface` (autograd): values, the
+    gradient of a random functional of every part and of a few parts alone, and `gradcheck`."""
+    from dnc.dnc import INTERFACE_PARTS, SquashedInterface, squash_interface
+
+    g = torch.Generator().manual_seed(3)
+    xi = (3 * torch.randn(4, DNC(1, 1, memory_width=W, read_heads=R).interface_size, generator=g,
+                          dtype=torch.float64)).requires_grad_()
+    got = SquashedInterface.apply(xi, R, W)
+    want = squash_interface(xi, R, W)
+    assert [p.shape for p in got] == [want[name].shape for name in INTERFACE_PARTS]
+    for a, name in zip(got, INTERFACE_PARTS, strict=True):
+        torch.testing.assert_close(a, want[name], rtol=0, atol=1e-15)
+    weights = [torch.randn(p.shape, generator=g, dtype=torch.float64) for p in got]
+    for use in (range(len(INTERFACE_PARTS)), (0,), (7, 8), (10, 11), (9,)):
+        grads = [torch.autograd.grad(sum((parts[i] * weights[i]).sum() for i in use), xi, retain_graph=True)[0]
+                 for parts in (got, [want[name] for name in INTERFACE_PARTS])]
+        torch.testing.assert_close(grads[0], grads[1], rtol=1e-12, atol=1e-14)
+    assert torch.autograd.gradcheck(lambda x: SquashedInterface.apply(x, R, W), (xi,))
+
+
 @pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])
 def test_shapes_and_float32_default(kw):
     torch.manual_seed(0)
