@@ -163,19 +163,23 @@ def squash_interface(xi: torch.Tensor, read_heads: int, memory_width: int) -> di
 
 
 class SquashedInterface(torch.autograd.Function):
-    """`squash_interface` as one Function: `(xi, R, W) -> ` the parts in `INTERFACE_PARTS` order.
+    """The clip and `squash_interface` as one Function: `(xi, R, W, clip) -> ` the parts in
+    `INTERFACE_PARTS` order (`clip` None: no clip).
 
-    The same values; one graph node where autograd makes about eighteen (the split, the views,
-    six squashing functions, the softmax and the gates' products), which at the DNC's sizes cost
-    more in bookkeeping than in arithmetic. Saves `xi` only; the backward recomputes the squashed
-    values it needs. The linear parts are returned as copies (not views of `xi`).
+    The same values; one graph node where autograd makes about sixteen (the clip, the split, the
+    views, six squashing functions, the softmax and the gates' products), which at the DNC's sizes
+    cost more in bookkeeping than in arithmetic. Saves `xi` only (the clip's input, which autograd's
+    clip kept too); the backward recomputes the squashed values it needs. The linear parts are
+    returned as copies (not views of `xi`).
     """
 
     @staticmethod
-    def forward(ctx, xi, read_heads, memory_width):
+    def forward(ctx, xi, read_heads, memory_width, clip):
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(xi)
-        ctx.sizes = (read_heads, memory_width)
+        ctx.sizes = (read_heads, memory_width, clip)
+        if clip is not None:
+            xi = xi.clamp(-clip, clip)
         parts = squash_interface(xi, read_heads, memory_width)
         for name in ("read_keys", "write_key", "write_vector"):
             parts[name] = parts[name].clone(memory_format=torch.contiguous_format)
@@ -185,11 +189,12 @@ class SquashedInterface(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, *grads):
         (xi,) = ctx.saved_tensors
-        R, W = ctx.sizes
+        R, W, clip = ctx.sizes
         B = xi.shape[0]
         g = dict(zip(INTERFACE_PARTS, grads, strict=True))
         sizes = _interface_sizes(R, W)
-        raw = torch.split(xi, sizes, dim=-1)
+        clipped = xi if clip is None else xi.clamp(-clip, clip)
+        raw = torch.split(clipped, sizes, dim=-1)
         grad_xi = torch.zeros_like(xi)
         out = torch.split(grad_xi, sizes, dim=-1)  # views: filling them fills grad_xi
 
@@ -228,7 +233,9 @@ class SquashedInterface(torch.autograd.Function):
             pi = torch.softmax(raw[9].reshape(B, R, 3), dim=-1)
             grad_pi = g["read_modes"]
             out[9].copy_((pi * (grad_pi - (grad_pi * pi).sum(-1, keepdim=True))).reshape(B, 3 * R))
-        return grad_xi, None, None
+        if clip is not None:  # as torch's clamp: the gradient passes where -clip <= xi <= clip
+            grad_xi.mul_((xi >= -clip) & (xi <= clip))
+        return grad_xi, None, None, None
 
 
 class DNC(nn.Module):
@@ -328,12 +335,14 @@ class DNC(nn.Module):
 
     # -- interface ----------------------------------------------------------------------------
     def split_interface(self, xi: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Split `xi [B, R*W + 3W + 5R + 3]` into the named, squashed interface parameters (eq. 2)
-        and the two gates of eq. 7 (`squash_interface`; in the fused variants with autograd, the
-        same values by one Function, `SquashedInterface`)."""
+        """Clip `xi [B, R*W + 3W + 5R + 3]` to `[-clip, clip]` and split it into the named, squashed
+        interface parameters (eq. 2) and the two gates of eq. 7 (`squash_interface`; in the fused
+        variants with autograd, the same values by one Function, `SquashedInterface`)."""
         if self.fused and torch.is_grad_enabled():
-            parts = SquashedInterface.apply(xi, self.read_heads, self.memory_width)
+            parts = SquashedInterface.apply(xi, self.read_heads, self.memory_width, self.clip)
             return dict(zip(INTERFACE_PARTS, parts, strict=True))
+        if self.clip is not None:
+            xi = xi.clamp(-self.clip, self.clip)
         return squash_interface(xi, self.read_heads, self.memory_width)
 
     # -- one step -------------------------------------------------------------------------------
@@ -355,10 +364,7 @@ class DNC(nn.Module):
         # 1. controller sees the previous read vectors
         h, c = self.controller(torch.cat([x, s.r.reshape(B, -1)], dim=-1), (s.h, s.c))
         # 2. interface
-        xi = self.interface(h)
-        if self.clip is not None:
-            xi = xi.clamp(-self.clip, self.clip)
-        io = self.split_interface(xi)
+        io = self.split_interface(self.interface(h))
         fused = self.fused
         g_w, g_a = io["write_gate"], io["allocation_gate"]
         pi_b, pi_c, pi_f = io["read_modes"].unbind(-1)  # (B, R) each

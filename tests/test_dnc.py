@@ -49,8 +49,9 @@ def test_squashed_interface_matches_the_plain_split_and_gradcheck():
     g = torch.Generator().manual_seed(3)
     xi = (3 * torch.randn(4, DNC(1, 1, memory_width=W, read_heads=R).interface_size, generator=g,
                           dtype=torch.float64)).requires_grad_()
-    got = SquashedInterface.apply(xi, R, W)
-    want = squash_interface(xi, R, W)
+    clip = 2.5  # some entries beyond it: their gradient is zero in both
+    got = SquashedInterface.apply(xi, R, W, clip)
+    want = squash_interface(xi.clamp(-clip, clip), R, W)
     assert [p.shape for p in got] == [want[name].shape for name in INTERFACE_PARTS]
     for a, name in zip(got, INTERFACE_PARTS, strict=True):
         torch.testing.assert_close(a, want[name], rtol=0, atol=1e-15)
@@ -59,7 +60,9 @@ def test_squashed_interface_matches_the_plain_split_and_gradcheck():
         grads = [torch.autograd.grad(sum((parts[i] * weights[i]).sum() for i in use), xi, retain_graph=True)[0]
                  for parts in (got, [want[name] for name in INTERFACE_PARTS])]
         torch.testing.assert_close(grads[0], grads[1], rtol=1e-12, atol=1e-14)
-    assert torch.autograd.gradcheck(lambda x: SquashedInterface.apply(x, R, W), (xi,))
+    assert (xi.abs() > clip).any()
+    assert torch.autograd.gradcheck(lambda x: SquashedInterface.apply(x, R, W, clip), (xi,))
+    assert torch.autograd.gradcheck(lambda x: SquashedInterface.apply(x, R, W, None), (xi,))
 
 
 @pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])
