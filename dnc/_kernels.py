@@ -2,12 +2,14 @@
 erase-and-write, the sparse link's directional weightings (with the read modes' mix), and the
 usage and allocation (retention, usage, the sort and the allocation's products in one call).
 
-`DenseLink` (dnc/link.py) calls these for contiguous CPU tensors when Numba is importable, and
-falls back to batched torch operations otherwise (CUDA, or no Numba). Each kernel works on one row
+`DenseLink`, `SparseLink` (dnc/link.py), `EraseAndWrite`, `WeightedWrite` and `UsageAllocation`
+(dnc/addressing.py) call these for contiguous CPU tensors when Numba is importable, and fall back
+to batched torch operations otherwise (CUDA, or no Numba). Each link kernel works on one row
 `L[b, i, :]` at a time, so the row stays in the cache while every quantity that needs it is
-computed; the batch is split across threads (`prange`), so no two threads write the same output.
-The mathematics is that of `link.link_update` and `link.directional_weights`; the tests compare
-all three.
+computed; every kernel works sample by sample, so a batch split across threads never has two
+threads write the same output. The mathematics is that of the plain functions (`link.link_update`,
+`link.directional_weights`, `addressing.erase_and_write`, `retention`, `usage`, `allocation`); the
+tests compare them.
 
 The kernels are serial and release the GIL (`nogil`); `link._run` splits large batches across a
 few Python threads. (Numba's own `parallel=True` was tried first: its OpenMP workers spin

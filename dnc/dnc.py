@@ -253,10 +253,10 @@ class DNC(nn.Module):
         weighting and the precedence and `K` entries per link row (Graves et al. 2016, Methods).
       clip: the interface vector is clipped to `[-clip, clip]` (DeepMind's `clip_value`); None for
         no clipping.
-      fused: use the hand-written autograd Functions (`addressing.UsageAllocation`,
-        `addressing.WeightedContent`, `addressing.EraseAndWrite`, `link.DenseLink` or
-        `link.SparseLink`; fused Numba kernels on the CPU), which save less and run faster; False
-        leaves every equation to autograd (the reference).
+      fused: use the hand-written autograd Functions (`SquashedInterface`,
+        `addressing.UsageAllocation`, `addressing.WeightedWrite`, `addressing.WeightedRead`,
+        `link.DenseLink` or `link.SparseLink`; fused Numba kernels on the CPU), which save less
+        and run faster; False leaves every equation to autograd (the reference).
       stop_usage_gradient: no gradient through `w^w_{t-1}` in the usage (eq. 5, as DeepMind);
         False makes every step fully differentiable (used by the gradient checks).
       memory_checkpoint: 0 (or 1) keeps every step's memory `M_t` for backward; `S >= 2` keeps it only
