@@ -122,3 +122,30 @@ def test_a_dask_straggler_is_resubmitted(tmp_path):
         results = dict(cluster.map_unordered(hang_once, [(i, marker) for i in range(4)]))
         assert time.monotonic() - start < 45
     assert Path(marker).exists() and results == {i: i * i for i in range(4)}
+
+
+def test_a_sigterm_while_an_environment_is_built_waits_for_its_cleanup():
+    """A worker terminated between starting an engine and registering its `close` would leave the
+    engine running (holding the parent's pipes); `closed_at_exit` holds the signal until both are done."""
+    import subprocess
+    import sys
+
+    script = """
+import os, signal, time
+from worldmodels import executors
+signal.signal(signal.SIGTERM, executors._on_terminate)
+class Engine:
+    def close(self):
+        print("closed", flush=True)
+def build():
+    os.kill(os.getpid(), signal.SIGTERM)  # the parent's terminate() arrives while the engine starts
+    time.sleep(0.2)  # the Python handler has run by now
+    print("built", flush=True)
+    return Engine()
+executors.closed_at_exit(build)
+print("not reached", flush=True)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.stdout.split() == ["built", "closed"], done.stderr
+    assert done.returncode == 128 + signal.SIGTERM

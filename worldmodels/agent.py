@@ -71,13 +71,12 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
     key = (job.vision_path, job.model_path, job.shape.game, job.max_episode_steps, job.frame_resize)
     if key not in _WORKER:
         from envs import make_env
-        from worldmodels.executors import at_exit
+        from worldmodels.executors import closed_at_exit
         from worldmodels.mdnrnn import load_model
         from worldmodels.vae import load_vision
 
         torch.set_num_threads(1)
-        env = make_env(job.shape.game, job.frame_resize, job.max_episode_steps)
-        at_exit(env.close)
+        env = closed_at_exit(lambda: make_env(job.shape.game, job.frame_resize, job.max_episode_steps))
         _WORKER[key] = (env, load_vision(job.vision_path)[0], load_model(job.model_path)[0])
     env, vae, model = _WORKER[key]
     return play_episode(env, vae, model, job.shape, job.params, job.env_seed, job.record)

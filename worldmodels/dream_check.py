@@ -58,14 +58,13 @@ _ENVS: dict[tuple, object] = {}
 def real_survival(job: tuple[str, str, int, int | None]) -> int:
     """Task: steps survived by an open-loop policy in the real game, `job` = (game, policy, seed, cap)."""
     from envs import make_env
-    from worldmodels.executors import at_exit
+    from worldmodels.executors import closed_at_exit
 
     game, policy, seed, cap = job
     steps = cap or game_spec(game).max_episode_steps
     actions = policy_actions(game, policy, steps, np.random.default_rng(seed))
     if (game, cap) not in _ENVS:  # one engine per worker process: starting ViZDoom costs more than an episode
-        _ENVS[game, cap] = make_env(game, 64, cap)
-        at_exit(_ENVS[game, cap].close)
+        _ENVS[game, cap] = closed_at_exit(lambda: make_env(game, 64, cap))
     env = _ENVS[game, cap]
     env.reset(seed=seed)
     for t, action in enumerate(actions, start=1):

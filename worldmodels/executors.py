@@ -65,7 +65,39 @@ def run_cleanups() -> None:
             _CLEANUPS.pop()()
 
 
+_HOLDING = 0
+_HELD_SIGNAL: int | None = None
+
+
+@contextlib.contextmanager
+def holding_termination() -> Iterator[None]:
+    """Hold off a worker's SIGTERM until the block ends: a block that builds something with a
+    cleanup (`make_env` starting ViZDoom's engine, then `at_exit(env.close)`) is not cut between
+    the two, which would leave the engine running, holding the parent's output pipes."""
+    global _HOLDING
+    _HOLDING += 1
+    try:
+        yield
+    finally:
+        _HOLDING -= 1
+        if not _HOLDING and _HELD_SIGNAL is not None:
+            _on_terminate(_HELD_SIGNAL, None)
+
+
+def closed_at_exit(build: Callable[[], Any]) -> Any:
+    """`build()`, whose result's `close()` runs when this process ends (`at_exit`); a worker's SIGTERM
+    is held off between the two (`holding_termination`). For a worker's environments."""
+    with holding_termination():
+        built = build()
+        at_exit(built.close)
+    return built
+
+
 def _on_terminate(signum, frame) -> None:
+    global _HELD_SIGNAL
+    if _HOLDING:
+        _HELD_SIGNAL = signum  # acted on when the holding block ends
+        return
     run_cleanups()
     os._exit(128 + signum)
 

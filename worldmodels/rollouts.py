@@ -97,11 +97,10 @@ def _env(game: str, frame_resize: int, max_episode_steps: int):
         import cv2
 
         from envs import make_env
-        from worldmodels.executors import at_exit
+        from worldmodels.executors import closed_at_exit
 
         cv2.setNumThreads(1)
-        _ENVS[key] = env = make_env(game, frame_resize, max_episode_steps)
-        at_exit(env.close)
+        _ENVS[key] = closed_at_exit(lambda: make_env(game, frame_resize, max_episode_steps))
     return _ENVS[key]
 
 
