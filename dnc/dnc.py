@@ -128,6 +128,16 @@ def _initial_link_index(batch: int, slots: int, k: int, device) -> torch.Tensor:
     return torch.arange(k, dtype=torch.int32, device=device).expand(batch, slots, k).contiguous()
 
 
+def lstm_cell(inputs: torch.Tensor, c: torch.Tensor, weight: torch.Tensor,
+              bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The controller's LSTM step (eq. 1) as `nn.LSTMCell` computes it, gates ordered i, f, g, o,
+    from one product: `inputs [B, X + R W + H]` (`[x_t ; flatten(r_{t-1}) ; h_{t-1}]`), `c [B, H]`,
+    `weight [4H, X + R W + H]`, `bias [4H]`. Returns `(h_t, c_t)`."""
+    i, f, g, o = torch.addmm(bias, inputs, weight.t()).chunk(4, dim=1)
+    c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+    return torch.sigmoid(o) * torch.tanh(c), c
+
+
 INTERFACE_PARTS = ("read_keys", "read_strengths", "write_key", "write_strength", "erase", "write_vector",
                    "free_gates", "allocation_gate", "write_gate", "read_modes", "write_allocation_gate",
                    "write_content_gate")
@@ -352,17 +362,30 @@ class DNC(nn.Module):
             return A.erase_and_write_
         return A.fused_erase_and_write if self.fused else A.erase_and_write
 
+    def _controller_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """`(W [4H, X + R W + H], b [4H])`: the controller's input and recurrent weights side by side
+        and its two biases summed, so that a fused step makes one product where `nn.LSTMCell` makes
+        two (built once per `forward` call; the parameters stay `nn.LSTMCell`'s)."""
+        cell = self.controller
+        return torch.cat([cell.weight_ih, cell.weight_hh], dim=1), cell.bias_ih + cell.bias_hh
+
     def _step(self, x: torch.Tensor, s: DNCState, in_place: bool = False,
-              tape: MemoryTape | None = None, t: int = 0) -> tuple[torch.Tensor, DNCState]:
+              tape: MemoryTape | None = None, t: int = 0,
+              weights: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, DNCState]:
         """Equations 1-13 for one step: `([h_t ; flatten(r_t)] [B, H + R W], state)`.
 
-        With a `tape`, the new memory is recorded as step `t` before anything saves it."""
+        With a `tape`, the new memory is recorded as step `t` before anything saves it. `weights`
+        are `_controller_weights()` (the fused variants; built here when not given)."""
         B = x.shape[0]
         if in_place and torch.is_grad_enabled():
             raise ValueError("DNC: in_place=True overwrites the state, which autograd needs; "
                              "use it under torch.no_grad()")
         # 1. controller sees the previous read vectors
-        h, c = self.controller(torch.cat([x, s.r.reshape(B, -1)], dim=-1), (s.h, s.c))
+        if self.fused:
+            weight, bias = weights if weights is not None else self._controller_weights()
+            h, c = lstm_cell(torch.cat([x, s.r.reshape(B, -1), s.h], dim=-1), s.c, weight, bias)
+        else:
+            h, c = self.controller(torch.cat([x, s.r.reshape(B, -1)], dim=-1), (s.h, s.c))
         # 2. interface
         io = self.split_interface(self.interface(h))
         fused = self.fused
@@ -457,9 +480,10 @@ class DNC(nn.Module):
                               "torch.utils.checkpoint or save_on_cpu); every memory is kept", stacklevel=2)
             else:
                 tape = MemoryTape(self.memory_checkpoint, self._erase_and_write(False), state.memory)
+        weights = self._controller_weights() if self.fused else None
         with tape.hooks() if tape is not None else nullcontext():
             for t, x_t in enumerate(x.unbind(0), 1):
-                f, state = self._step(x_t, state, in_place, tape, t)
+                f, state = self._step(x_t, state, in_place, tape, t, weights)
                 features.append(f)
         # 14. one output product for the whole sequence (it is outside the recurrence)
         return self.output(torch.stack(features, 0)), state

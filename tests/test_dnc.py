@@ -41,6 +41,25 @@ def test_interface_size_is_471_for_the_thesis_memory():
     assert make().interface_size == R * W + 3 * W + 5 * R + 3
 
 
+def test_controller_step_from_one_product_equals_lstm_cell():
+    """The fused step's controller (`lstm_cell` on `nn.LSTMCell`'s weights side by side) gives
+    `nn.LSTMCell`'s `h` and `c`, and the same gradients at its parameters."""
+    from dnc.dnc import lstm_cell
+
+    model = make()
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(3, X + R * W, generator=g, dtype=torch.float64)
+    h0, c0 = (torch.randn(3, H, generator=g, dtype=torch.float64) for _ in range(2))
+    want = model.controller(x, (h0, c0))
+    got = lstm_cell(torch.cat([x, h0], dim=1), c0, *model._controller_weights())
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    params = list(model.controller.parameters())
+    for a, b in zip(torch.autograd.grad(sum(t.sum() for t in got), params),
+                    torch.autograd.grad(sum(t.sum() for t in want), params), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+
+
 def test_squashed_interface_matches_the_plain_split_and_gradcheck():
     """`SquashedInterface` (one Function) against `squash_interface` (autograd): values, the
     gradient of a random functional of every part and of a few parts alone, and `gradcheck`."""
