@@ -128,14 +128,86 @@ def _initial_link_index(batch: int, slots: int, k: int, device) -> torch.Tensor:
     return torch.arange(k, dtype=torch.int32, device=device).expand(batch, slots, k).contiguous()
 
 
-def lstm_cell(inputs: torch.Tensor, c: torch.Tensor, weight: torch.Tensor,
-              bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The controller's LSTM step (eq. 1) as `nn.LSTMCell` computes it, gates ordered i, f, g, o,
-    from one product: `inputs [B, X + R W + H]` (`[x_t ; flatten(r_{t-1}) ; h_{t-1}]`), `c [B, H]`,
-    `weight [4H, X + R W + H]`, `bias [4H]`. Returns `(h_t, c_t)`."""
-    i, f, g, o = torch.addmm(bias, inputs, weight.t()).chunk(4, dim=1)
-    c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-    return torch.sigmoid(o) * torch.tanh(c), c
+class ControllerProduct(torch.autograd.Function):
+    """`(inputs, W_ih, W_hh, b_ih, b_hh, stacked) -> inputs [W_ih, W_hh]^T + b_ih + b_hh`, the
+    controller LSTM's gate pre-activations `[B, 4H]` from `inputs = [x_t ; flatten(r_{t-1}) ;
+    h_{t-1}]` in one product, where `nn.LSTMCell` makes two.
+
+    `stacked = (W, b)` are the weights side by side and the biases summed (`DNC._controller_weights`,
+    built once per `forward` call without autograd). The copy is not kept for backward, which
+    multiplies by the parameters themselves, so it costs no activation memory. Saves `inputs`.
+    """
+
+    @staticmethod
+    def forward(ctx, inputs, weight_ih, weight_hh, bias_ih, bias_hh, stacked):
+        ctx.save_for_backward(inputs, weight_ih, weight_hh)
+        weight, bias = stacked
+        return torch.addmm(bias, inputs, weight.t())
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        inputs, weight_ih, weight_hh = ctx.saved_tensors
+        n = weight_ih.shape[1]
+        grad_inputs = torch.cat([grad @ weight_ih, grad @ weight_hh], dim=1)
+        grad_t = grad.t()
+        grad_bias = grad.sum(0)
+        return (grad_inputs, grad_t @ inputs[:, :n], grad_t @ inputs[:, n:], grad_bias, grad_bias.clone(), None)
+
+
+def controller_product(inputs, weight_ih, weight_hh, bias_ih, bias_hh, stacked):
+    """`ControllerProduct` (with autograd) or the plain product: `[B, 4H]`."""
+    if torch.is_grad_enabled():
+        return ControllerProduct.apply(inputs, weight_ih, weight_hh, bias_ih, bias_hh, stacked)
+    weight, bias = stacked
+    return torch.addmm(bias, inputs, weight.t())
+
+
+def lstm_gates(gates: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The controller's LSTM cell (eq. 1) as `nn.LSTMCell` computes it, gates ordered i, f, g, o:
+    `(h_t, c_t)` from the pre-activations `gates [B, 4H]` and `c [B, H]`; with autograd one
+    Function (`LSTMGates`)."""
+    if torch.is_grad_enabled():
+        return LSTMGates.apply(gates, c)
+    return _lstm_gates(gates, c)[:2]
+
+
+def _lstm_gates(gates, c):
+    """`(h_t, c_t, (i, f, g, o))` from the gates' pre-activations `[B, 4H]` and `c_{t-1} [B, H]`."""
+    i, f, g, o = gates.chunk(4, dim=1)
+    i, f, g, o = torch.sigmoid(i), torch.sigmoid(f), torch.tanh(g), torch.sigmoid(o)
+    c = f * c + i * g
+    return o * torch.tanh(c), c, (i, f, g, o)
+
+
+class LSTMGates(torch.autograd.Function):
+    """`(gates [B, 4H], c_{t-1} [B, H]) -> (h_t, c_t)`: an LSTM cell's squashing and products in one
+    Function. The same values as `nn.LSTMCell`'s; it saves the pre-activations and the two cells
+    (`c_t` is the next step's `c_{t-1}`) where autograd keeps about ten `[B, H]` tensors, and
+    recomputes the rest in backward."""
+
+    @staticmethod
+    def forward(ctx, gates, c_prev):
+        ctx.set_materialize_grads(False)
+        h, c, _ = _lstm_gates(gates, c_prev)
+        ctx.save_for_backward(gates, c_prev, c)
+        return h, c
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_h, grad_c):
+        gates, c_prev, c = ctx.saved_tensors
+        i, f, g, o = gates.chunk(4, dim=1)
+        i, f, g, o = torch.sigmoid(i), torch.sigmoid(f), torch.tanh(g), torch.sigmoid(o)
+        tanh_c = torch.tanh(c)
+        grad_c = torch.zeros_like(c) if grad_c is None else grad_c.clone()
+        grad_o = torch.zeros_like(o)
+        if grad_h is not None:
+            grad_o = grad_h * tanh_c
+            grad_c.addcmul_(grad_h * o, 1.0 - tanh_c * tanh_c)
+        grad_gates = torch.cat([grad_c * g * i * (1.0 - i), grad_c * c_prev * f * (1.0 - f),
+                                grad_c * i * (1.0 - g * g), grad_o * o * (1.0 - o)], dim=1)
+        return grad_gates, grad_c * f
 
 
 INTERFACE_PARTS = ("read_keys", "read_strengths", "write_key", "write_strength", "erase", "write_vector",
@@ -364,10 +436,11 @@ class DNC(nn.Module):
 
     def _controller_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
         """`(W [4H, X + R W + H], b [4H])`: the controller's input and recurrent weights side by side
-        and its two biases summed, so that a fused step makes one product where `nn.LSTMCell` makes
-        two (built once per `forward` call; the parameters stay `nn.LSTMCell`'s)."""
+        and its two biases summed, without autograd (`ControllerProduct` takes them; built once per
+        `forward` call, the parameters stay `nn.LSTMCell`'s)."""
         cell = self.controller
-        return torch.cat([cell.weight_ih, cell.weight_hh], dim=1), cell.bias_ih + cell.bias_hh
+        with torch.no_grad():
+            return torch.cat([cell.weight_ih, cell.weight_hh], dim=1), cell.bias_ih + cell.bias_hh
 
     def _step(self, x: torch.Tensor, s: DNCState, in_place: bool = False,
               tape: MemoryTape | None = None, t: int = 0,
@@ -382,8 +455,11 @@ class DNC(nn.Module):
                              "use it under torch.no_grad()")
         # 1. controller sees the previous read vectors
         if self.fused:
-            weight, bias = weights if weights is not None else self._controller_weights()
-            h, c = lstm_cell(torch.cat([x, s.r.reshape(B, -1), s.h], dim=-1), s.c, weight, bias)
+            cell = self.controller
+            stacked = weights if weights is not None else self._controller_weights()
+            gates = controller_product(torch.cat([x, s.r.reshape(B, -1), s.h], dim=-1), cell.weight_ih,
+                                       cell.weight_hh, cell.bias_ih, cell.bias_hh, stacked)
+            h, c = lstm_gates(gates, s.c)
         else:
             h, c = self.controller(torch.cat([x, s.r.reshape(B, -1)], dim=-1), (s.h, s.c))
         # 2. interface

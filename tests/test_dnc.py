@@ -42,22 +42,37 @@ def test_interface_size_is_471_for_the_thesis_memory():
 
 
 def test_controller_step_from_one_product_equals_lstm_cell():
-    """The fused step's controller (`lstm_cell` on `nn.LSTMCell`'s weights side by side) gives
-    `nn.LSTMCell`'s `h` and `c`, and the same gradients at its parameters."""
-    from dnc.dnc import lstm_cell
+    """The fused step's controller (`ControllerProduct` on `nn.LSTMCell`'s weights side by side,
+    then `LSTMGates`) gives `nn.LSTMCell`'s `h` and `c`, and the same gradients at its parameters
+    and inputs; with autograd off, the same values."""
+    from dnc.dnc import LSTMGates, controller_product, lstm_gates
 
     model = make()
+    cell = model.controller
     g = torch.Generator().manual_seed(4)
-    x = torch.randn(3, X + R * W, generator=g, dtype=torch.float64)
-    h0, c0 = (torch.randn(3, H, generator=g, dtype=torch.float64) for _ in range(2))
-    want = model.controller(x, (h0, c0))
-    got = lstm_cell(torch.cat([x, h0], dim=1), c0, *model._controller_weights())
+    x = torch.randn(3, X + R * W, generator=g, dtype=torch.float64).requires_grad_()
+    h0, c0 = (torch.randn(3, H, generator=g, dtype=torch.float64).requires_grad_() for _ in range(2))
+
+    def fused(x, h0, c0):
+        gates = controller_product(torch.cat([x, h0], dim=1), cell.weight_ih, cell.weight_hh, cell.bias_ih,
+                                   cell.bias_hh, model._controller_weights())
+        return lstm_gates(gates, c0)
+
+    got, want = fused(x, h0, c0), cell(x, (h0, c0))
     for a, b in zip(got, want, strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
-    params = list(model.controller.parameters())
-    for a, b in zip(torch.autograd.grad(sum(t.sum() for t in got), params),
-                    torch.autograd.grad(sum(t.sum() for t in want), params), strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    with torch.no_grad():
+        for a, b in zip(fused(x, h0, c0), want, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    wrt = [*cell.parameters(), x, h0, c0]
+    weights = [torch.randn(t.shape, generator=g, dtype=torch.float64) for t in got]
+    for use in ((0, 1), (0,), (1,)):  # h and c, h alone, c alone
+        grads = [torch.autograd.grad(sum((out[k] * weights[k]).sum() for k in use), wrt, retain_graph=True)
+                 for out in (got, want)]
+        for a, b in zip(*grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    gates = torch.randn(3, 4 * H, generator=g, dtype=torch.float64).requires_grad_()
+    assert torch.autograd.gradcheck(LSTMGates.apply, (gates, c0))
 
 
 def test_squashed_interface_matches_the_plain_split_and_gradcheck():
