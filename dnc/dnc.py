@@ -128,56 +128,26 @@ def _initial_link_index(batch: int, slots: int, k: int, device) -> torch.Tensor:
     return torch.arange(k, dtype=torch.int32, device=device).expand(batch, slots, k).contiguous()
 
 
-class ControllerProduct(torch.autograd.Function):
-    """`(inputs, W_ih, W_hh, b_ih, b_hh, stacked) -> inputs [W_ih, W_hh]^T + b_ih + b_hh`, the
-    controller LSTM's gate pre-activations `[B, 4H]` from `inputs = [x_t ; flatten(r_{t-1}) ;
-    h_{t-1}]` in one product, where `nn.LSTMCell` makes two.
-
-    `stacked = (W, b)` are the weights side by side and the biases summed (`DNC._controller_weights`,
-    built once per `forward` call without autograd). The copy is not kept for backward, which
-    multiplies by the parameters themselves, so it costs no activation memory. Saves `inputs`.
-    """
-
-    @staticmethod
-    def forward(ctx, inputs, weight_ih, weight_hh, bias_ih, bias_hh, stacked):
-        ctx.save_for_backward(inputs, weight_ih, weight_hh)
-        weight, bias = stacked
-        return torch.addmm(bias, inputs, weight.t())
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad):
-        inputs, weight_ih, weight_hh = ctx.saved_tensors
-        n = weight_ih.shape[1]
-        grad_inputs = torch.cat([grad @ weight_ih, grad @ weight_hh], dim=1)
-        grad_t = grad.t()
-        grad_bias = grad.sum(0)
-        return (grad_inputs, grad_t @ inputs[:, :n], grad_t @ inputs[:, n:], grad_bias, grad_bias.clone(), None)
-
-
-def controller_product(inputs, weight_ih, weight_hh, bias_ih, bias_hh, stacked):
-    """`ControllerProduct` (with autograd) or the plain product: `[B, 4H]`."""
-    if torch.is_grad_enabled():
-        return ControllerProduct.apply(inputs, weight_ih, weight_hh, bias_ih, bias_hh, stacked)
-    weight, bias = stacked
-    return torch.addmm(bias, inputs, weight.t())
-
-
 def lstm_gates(gates: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The controller's LSTM cell (eq. 1) as `nn.LSTMCell` computes it, gates ordered i, f, g, o:
     `(h_t, c_t)` from the pre-activations `gates [B, 4H]` and `c [B, H]`; with autograd one
     Function (`LSTMGates`)."""
     if torch.is_grad_enabled():
         return LSTMGates.apply(gates, c)
-    return _lstm_gates(gates, c)[:2]
+    return _lstm_gates(gates, c)
+
+
+def _squashed_gates(gates):
+    """`(i, f, g, o)`, `[B, H]` each, from the pre-activations `[B, 4H]`."""
+    i, f, g, o = gates.chunk(4, dim=1)
+    return torch.sigmoid(i), torch.sigmoid(f), torch.tanh(g), torch.sigmoid(o)
 
 
 def _lstm_gates(gates, c):
-    """`(h_t, c_t, (i, f, g, o))` from the gates' pre-activations `[B, 4H]` and `c_{t-1} [B, H]`."""
-    i, f, g, o = gates.chunk(4, dim=1)
-    i, f, g, o = torch.sigmoid(i), torch.sigmoid(f), torch.tanh(g), torch.sigmoid(o)
+    """`(h_t, c_t)` from the gates' pre-activations `[B, 4H]` and `c_{t-1} [B, H]`."""
+    i, f, g, o = _squashed_gates(gates)
     c = f * c + i * g
-    return o * torch.tanh(c), c, (i, f, g, o)
+    return o * torch.tanh(c), c
 
 
 class LSTMGates(torch.autograd.Function):
@@ -189,7 +159,7 @@ class LSTMGates(torch.autograd.Function):
     @staticmethod
     def forward(ctx, gates, c_prev):
         ctx.set_materialize_grads(False)
-        h, c, _ = _lstm_gates(gates, c_prev)
+        h, c = _lstm_gates(gates, c_prev)
         ctx.save_for_backward(gates, c_prev, c)
         return h, c
 
@@ -197,8 +167,7 @@ class LSTMGates(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, grad_h, grad_c):
         gates, c_prev, c = ctx.saved_tensors
-        i, f, g, o = gates.chunk(4, dim=1)
-        i, f, g, o = torch.sigmoid(i), torch.sigmoid(f), torch.tanh(g), torch.sigmoid(o)
+        i, f, g, o = _squashed_gates(gates)
         tanh_c = torch.tanh(c)
         grad_c = torch.zeros_like(c) if grad_c is None else grad_c.clone()
         grad_o = torch.zeros_like(o)
@@ -434,34 +403,24 @@ class DNC(nn.Module):
             return A.erase_and_write_
         return A.fused_erase_and_write if self.fused else A.erase_and_write
 
-    def _controller_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """`(W [4H, X + R W + H], b [4H])`: the controller's input and recurrent weights side by side
-        and its two biases summed, without autograd (`ControllerProduct` takes them; built once per
-        `forward` call, the parameters stay `nn.LSTMCell`'s)."""
-        cell = self.controller
-        with torch.no_grad():
-            return torch.cat([cell.weight_ih, cell.weight_hh], dim=1), cell.bias_ih + cell.bias_hh
-
     def _step(self, x: torch.Tensor, s: DNCState, in_place: bool = False,
-              tape: MemoryTape | None = None, t: int = 0,
-              weights: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, DNCState]:
+              tape: MemoryTape | None = None, t: int = 0) -> tuple[torch.Tensor, DNCState]:
         """Equations 1-13 for one step: `([h_t ; flatten(r_t)] [B, H + R W], state)`.
 
-        With a `tape`, the new memory is recorded as step `t` before anything saves it. `weights`
-        are `_controller_weights()` (the fused variants; built here when not given)."""
+        With a `tape`, the new memory is recorded as step `t` before anything saves it."""
         B = x.shape[0]
         if in_place and torch.is_grad_enabled():
             raise ValueError("DNC: in_place=True overwrites the state, which autograd needs; "
                              "use it under torch.no_grad()")
         # 1. controller sees the previous read vectors
-        if self.fused:
+        inputs = torch.cat([x, s.r.reshape(B, -1)], dim=-1)
+        if self.fused:  # nn.LSTMCell's products, its squashing as one Function
             cell = self.controller
-            stacked = weights if weights is not None else self._controller_weights()
-            gates = controller_product(torch.cat([x, s.r.reshape(B, -1), s.h], dim=-1), cell.weight_ih,
-                                       cell.weight_hh, cell.bias_ih, cell.bias_hh, stacked)
+            gates = torch.addmm(cell.bias_ih, inputs, cell.weight_ih.t()) + torch.addmm(cell.bias_hh, s.h,
+                                                                                         cell.weight_hh.t())
             h, c = lstm_gates(gates, s.c)
         else:
-            h, c = self.controller(torch.cat([x, s.r.reshape(B, -1)], dim=-1), (s.h, s.c))
+            h, c = self.controller(inputs, (s.h, s.c))
         # 2. interface
         io = self.split_interface(self.interface(h))
         fused = self.fused
@@ -556,10 +515,9 @@ class DNC(nn.Module):
                               "torch.utils.checkpoint or save_on_cpu); every memory is kept", stacklevel=2)
             else:
                 tape = MemoryTape(self.memory_checkpoint, self._erase_and_write(False), state.memory)
-        weights = self._controller_weights() if self.fused else None
         with tape.hooks() if tape is not None else nullcontext():
             for t, x_t in enumerate(x.unbind(0), 1):
-                f, state = self._step(x_t, state, in_place, tape, t, weights)
+                f, state = self._step(x_t, state, in_place, tape, t)
                 features.append(f)
         # 14. one output product for the whole sequence (it is outside the recurrence)
         return self.output(torch.stack(features, 0)), state

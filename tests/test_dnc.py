@@ -41,21 +41,19 @@ def test_interface_size_is_471_for_the_thesis_memory():
     assert make().interface_size == R * W + 3 * W + 5 * R + 3
 
 
-def test_controller_step_from_one_product_equals_lstm_cell():
-    """The fused step's controller (`ControllerProduct` on `nn.LSTMCell`'s weights side by side,
-    then `LSTMGates`) gives `nn.LSTMCell`'s `h` and `c`, and the same gradients at its parameters
-    and inputs; with autograd off, the same values."""
-    from dnc.dnc import LSTMGates, controller_product, lstm_gates
+def test_lstm_gates_equal_lstm_cell_and_gradcheck():
+    """The fused step's controller (`nn.LSTMCell`'s two products, then `LSTMGates`) gives
+    `nn.LSTMCell`'s `h` and `c` and the same gradients at its parameters and inputs; with autograd
+    off, the same values; and `LSTMGates` passes `gradcheck`."""
+    from dnc.dnc import LSTMGates, lstm_gates
 
-    model = make()
-    cell = model.controller
+    cell = make().controller
     g = torch.Generator().manual_seed(4)
     x = torch.randn(3, X + R * W, generator=g, dtype=torch.float64).requires_grad_()
     h0, c0 = (torch.randn(3, H, generator=g, dtype=torch.float64).requires_grad_() for _ in range(2))
 
     def fused(x, h0, c0):
-        gates = controller_product(torch.cat([x, h0], dim=1), cell.weight_ih, cell.weight_hh, cell.bias_ih,
-                                   cell.bias_hh, model._controller_weights())
+        gates = torch.addmm(cell.bias_ih, x, cell.weight_ih.t()) + torch.addmm(cell.bias_hh, h0, cell.weight_hh.t())
         return lstm_gates(gates, c0)
 
     got, want = fused(x, h0, c0), cell(x, (h0, c0))
