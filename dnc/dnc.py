@@ -304,7 +304,7 @@ class DNC(nn.Module):
         weighting and the precedence and `K` entries per link row (Graves et al. 2016, Methods).
       clip: the interface vector is clipped to `[-clip, clip]` (DeepMind's `clip_value`); None for
         no clipping.
-      fused: use the hand-written autograd Functions (`SquashedInterface`,
+      fused: use the hand-written autograd Functions (`LSTMGates`, `SquashedInterface`,
         `addressing.UsageAllocation`, `addressing.WeightedWrite`, `addressing.WeightedRead`,
         `link.DenseLink` or `link.SparseLink`; fused Numba kernels on the CPU), which save less
         and run faster; False leaves every equation to autograd (the reference).
