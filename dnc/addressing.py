@@ -307,6 +307,9 @@ class UsageAllocation(torch.autograd.Function):
     `[B, R, N]`. The backward recomputes the retention, the sorted usage and its products.
     The gradient flows through the sorted values, not the permutation (as `allocation`).
     `w^w_{t-1}` gets a gradient only when it requires one (`stop_usage_gradient=False`).
+    On contiguous CPU float tensors (with Numba) each direction is one kernel call, whose sort is a
+    stable radix sort on the usages' bits (torch's stable sort alone cost 0.4 ms at B = 32, N =
+    256); elsewhere torch operations.
     """
 
     @staticmethod
