@@ -170,8 +170,9 @@ class LSTMGates(torch.autograd.Function):
         i, f, g, o = _squashed_gates(gates)
         tanh_c = torch.tanh(c)
         grad_c = torch.zeros_like(c) if grad_c is None else grad_c.clone()
-        grad_o = torch.zeros_like(o)
-        if grad_h is not None:
+        if grad_h is None:
+            grad_o = torch.zeros_like(o)
+        else:
             grad_o = grad_h * tanh_c
             grad_c.addcmul_(grad_h * o, 1.0 - tanh_c * tanh_c)
         grad_gates = torch.cat([grad_c * g * i * (1.0 - i), grad_c * c_prev * f * (1.0 - f),

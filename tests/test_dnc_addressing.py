@@ -465,6 +465,25 @@ def test_weighted_content_matches_and_gradcheck(g):
     assert torch.autograd.gradcheck(A.WeightedContent.apply, one)
 
 
+def assert_matches_plain(fused, plain, inputs, g):
+    """`fused(*inputs)` against `plain(*inputs)`, two outputs each: the values (also without
+    autograd) and the gradients of a random functional of each output alone and of both (where the
+    plain code leaves an input unused, the fused gradient is zero). Returns the fused outputs."""
+    got, want = fused(*inputs), plain(*inputs)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    with torch.no_grad():
+        for a, b in zip(fused(*inputs), want, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    weights = [randn(g, *t.shape) for t in want]
+    for use in ((0,), (1,), (0, 1)):
+        grads = [torch.autograd.grad(sum((out[i] * weights[i]).sum() for i in use), inputs, retain_graph=True,
+                                     allow_unused=True) for out in (got, want)]
+        for a, b, x in zip(*grads, inputs, strict=True):
+            torch.testing.assert_close(a, torch.zeros_like(x) if b is None else b, rtol=1e-10, atol=1e-12)
+    return got
+
+
 def test_weighted_read_matches_and_gradcheck(g):
     """`WeightedRead` (eqs. 12 and 13 in one Function) against `directional + weighted_content` and
     `read`: values, gradients of each output alone and of both, and `gradcheck`."""
@@ -477,18 +496,7 @@ def test_weighted_read_matches_and_gradcheck(g):
         w = directional + scale.unsqueeze(-1) * A.content_weighting(M, keys, beta)
         return w, A.read(M, w)
 
-    got, want = A.weighted_read(*inputs), plain(*inputs)
-    for a, b in zip(got, want, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
-    with torch.no_grad():
-        for a, b in zip(A.weighted_read(*inputs), want, strict=True):
-            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
-    weights = (randn(g, B, R, N), randn(g, B, R, W))
-    for use in ((0,), (1,), (0, 1)):  # only w^r_t used, only r_t, both
-        grads = [torch.autograd.grad(sum((out[i] * weights[i]).sum() for i in use), inputs, retain_graph=True)
-                 for out in (got, want)]
-        for a, b in zip(*grads, strict=True):
-            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert_matches_plain(A.weighted_read, plain, inputs, g)
     assert torch.autograd.gradcheck(A.WeightedRead.apply, inputs)
 
 
@@ -505,20 +513,9 @@ def test_weighted_write_matches_and_gradcheck(g):
         w = alloc + scale * A.content_weighting(M, key, beta).squeeze(1)
         return w, A.erase_and_write(M, w, erase, vector)
 
-    got, want = A.weighted_write(*inputs), plain(*inputs)
-    for a, b in zip(got, want, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
-    with torch.no_grad():
-        for a, b in zip(A.weighted_write(*inputs), want, strict=True):
-            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    got = assert_matches_plain(A.weighted_write, plain, inputs, g)
     # the memory a tape replays with EraseAndWrite is bit for bit the one written here
     assert torch.equal(A.fused_erase_and_write(M, got[0], erase, vector), got[1])
-    weights = (randn(g, B, N), randn(g, B, N, W))
-    for use in ((0,), (1,), (0, 1)):  # only w^w_t used, only M_t, both
-        grads = [torch.autograd.grad(sum((out[i] * weights[i]).sum() for i in use), inputs, retain_graph=True,
-                                     allow_unused=True) for out in (got, want)]
-        for a, b, x in zip(*grads, inputs, strict=True):  # unused by the plain code: zero here
-            torch.testing.assert_close(a, torch.zeros_like(x) if b is None else b, rtol=1e-10, atol=1e-12)
     assert torch.autograd.gradcheck(A.WeightedWrite.apply, inputs)
 
 
