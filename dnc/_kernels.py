@@ -25,97 +25,129 @@ from numba import njit, prange  # prange runs as range: the kernels are serial
 
 from .addressing import EPSILON
 
+HEADS = 4
+"""The read heads a link kernel takes: `link.py` pads fewer with zero heads and leaves more to torch.
+(Four heads written out let each row's single pass keep every head's sums in registers; a loop
+over a run-time head count took more passes over each row, and 1.1-1.2x (forward) and 1.3-1.4x
+(backward) the time.)"""
+
 
 def _link_forward(prev_link, w, p, wr, link, fwd, bwd):  # pragma: no cover - compiled
     """`link[b] = ((1 - w_i - w_j) prev_link + w_i p_j) (1 - I)`, `fwd = wr L^T`, `bwd = wr L`.
 
-    Shapes: prev_link, link `[B, N, N]`; w, p `[B, N]`; wr, fwd, bwd `[B, R, N]` (outputs zeroed
-    here). `link` may be `prev_link` itself: each row is built in a scratch row and stored last
-    (writing straight into an aliased row would defeat the vectoriser's overlap check).
+    Shapes: prev_link, link `[B, N, N]`; w, p `[B, N]`; wr, fwd, bwd `[B, 4, N]` (`HEADS`;
+    outputs zeroed here). One pass per row `i` computes the row and every head's sums; the
+    diagonal's term is taken back after it. `link` may be `prev_link` itself: each row is built in
+    a scratch row and stored last (writing straight into an aliased row would defeat the
+    vectoriser's overlap check).
     """
     B, N, _ = prev_link.shape
-    R = wr.shape[1]
     one, zero = link.dtype.type(1.0), link.dtype.type(0.0)  # typed: a bare 1.0 is float64 in Numba
     for b in prange(B):
         row = np.empty(N, dtype=link.dtype)
-        for r in range(R):
-            for j in range(N):
-                bwd[b, r, j] = 0.0
+        wb, pb = w[b], p[b]
+        w0, w1, w2, w3 = wr[b, 0], wr[b, 1], wr[b, 2], wr[b, 3]
+        b0, b1, b2, b3 = bwd[b, 0], bwd[b, 1], bwd[b, 2], bwd[b, 3]
+        for j in range(N):
+            b0[j] = zero
+            b1[j] = zero
+            b2[j] = zero
+            b3[j] = zero
         for i in range(N):
-            wi = w[b, i]
+            wi = wb[i]
             one_minus_wi = one - wi
+            r0, r1, r2, r3 = w0[i], w1[i], w2[i], w3[i]
             prow = prev_link[b, i]
+            a0 = a1 = a2 = a3 = zero
             for j in range(N):
-                row[j] = (one_minus_wi - w[b, j]) * prow[j] + wi * p[b, j]
-            row[i] = 0.0
-            for r in range(R):
-                acc = zero
-                wri = wr[b, r, i]
-                for j in range(N):
-                    acc += row[j] * wr[b, r, j]
-                    bwd[b, r, j] += row[j] * wri
-                fwd[b, r, i] = acc
+                lj = (one_minus_wi - wb[j]) * prow[j] + wi * pb[j]
+                row[j] = lj
+                a0 += lj * w0[j]
+                a1 += lj * w1[j]
+                a2 += lj * w2[j]
+                a3 += lj * w3[j]
+                b0[j] += lj * r0
+                b1[j] += lj * r1
+                b2[j] += lj * r2
+                b3[j] += lj * r3
+            lii = row[i]  # masked by (1 - I): take its term back out
+            row[i] = zero
+            b0[i] -= lii * r0
+            b1[i] -= lii * r1
+            b2[i] -= lii * r2
+            b3[i] -= lii * r3
+            fwd[b, 0, i] = a0 - lii * r0
+            fwd[b, 1, i] = a1 - lii * r1
+            fwd[b, 2, i] = a2 - lii * r2
+            fwd[b, 3, i] = a3 - lii * r3
             out = link[b, i]
             for j in range(N):
                 out[j] = row[j]
 
 
 def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad_bwd,
-                  grad_prev_link, grad_w, grad_p, grad_wr):  # pragma: no cover - compiled
-    """Gradients of `link_forward` with respect to `prev_link, w, p, wr`, in one pass over rows.
+                   grad_prev_link, grad_w, grad_p, grad_wr):  # pragma: no cover - compiled
+    """Gradients of `link_forward` with respect to `prev_link, w, p, wr`, one pass per row.
 
     `G_ij = (grad_link_ij + sum_r gF_ri wr_rj + wr_ri gB_rj) [i != j]` is the gradient at
     `L_ij` (before the diagonal mask); then `dprev_link = G (1 - w_i - w_j)`,
     `dw_i = sum_j G_ij (p_j - Lp_ij) - sum_k G_ki Lp_ki`, `dp_j = sum_i G_ij w_i`,
-    `dwr_rj = sum_i gF_ri L_ij + sum_k gB_rk L_jk`.
+    `dwr_rj = sum_i gF_ri L_ij + sum_k gB_rk L_jk`. Four heads (`HEADS`), as `link_forward`;
+    the pass includes `j = i` and takes the diagonal's terms back after it.
     """
     B, N, _ = prev_link.shape
-    R = wr.shape[1]
     one, zero = prev_link.dtype.type(1.0), prev_link.dtype.type(0.0)
+    no_grad_row = np.zeros(N, dtype=prev_link.dtype)
     for b in prange(B):
-        g = np.empty(N, dtype=prev_link.dtype)
-        lrow = np.empty(N, dtype=prev_link.dtype)
+        wb, pb, gw, gp = w[b], p[b], grad_w[b], grad_p[b]
+        w0, w1, w2, w3 = wr[b, 0], wr[b, 1], wr[b, 2], wr[b, 3]
+        b0, b1, b2, b3 = grad_bwd[b, 0], grad_bwd[b, 1], grad_bwd[b, 2], grad_bwd[b, 3]
+        d0, d1, d2, d3 = grad_wr[b, 0], grad_wr[b, 1], grad_wr[b, 2], grad_wr[b, 3]
         for j in range(N):
-            grad_w[b, j] = 0.0
-            grad_p[b, j] = 0.0
-        for r in range(R):
-            for j in range(N):
-                grad_wr[b, r, j] = 0.0
+            gw[j] = zero
+            gp[j] = zero
+            d0[j] = zero
+            d1[j] = zero
+            d2[j] = zero
+            d3[j] = zero
         for i in range(N):
-            wi = w[b, i]
+            wi = wb[i]
             one_minus_wi = one - wi
+            f0, f1, f2, f3 = grad_fwd[b, 0, i], grad_fwd[b, 1, i], grad_fwd[b, 2, i], grad_fwd[b, 3, i]
+            r0, r1, r2, r3 = w0[i], w1[i], w2[i], w3[i]
             prow = prev_link[b, i]
-            if has_grad_link:
-                for j in range(N):
-                    g[j] = grad_link[b, i, j]
-            else:
-                for j in range(N):
-                    g[j] = 0.0
-            for r in range(R):
-                gfi = grad_fwd[b, r, i]
-                wri = wr[b, r, i]
-                for j in range(N):
-                    g[j] += gfi * wr[b, r, j] + wri * grad_bwd[b, r, j]
-            g[i] = 0.0
-            for j in range(N):
-                lrow[j] = (one_minus_wi - w[b, j]) * prow[j] + wi * p[b, j]
-            lrow[i] = 0.0
+            grow = grad_link[b, i] if has_grad_link else no_grad_row
             out = grad_prev_link[b, i]
-            acc_w = zero
+            acc_w = a0 = a1 = a2 = a3 = zero
             for j in range(N):
-                gj = g[j]
-                out[j] = gj * (one_minus_wi - w[b, j])
-                acc_w += gj * (p[b, j] - prow[j])
-                grad_w[b, j] -= gj * prow[j]
-                grad_p[b, j] += gj * wi
-            grad_w[b, i] += acc_w
-            for r in range(R):
-                gfi = grad_fwd[b, r, i]
-                acc = zero
-                for j in range(N):
-                    grad_wr[b, r, j] += gfi * lrow[j]
-                    acc += grad_bwd[b, r, j] * lrow[j]
-                grad_wr[b, r, i] += acc
+                g = (grow[j] + f0 * w0[j] + r0 * b0[j] + f1 * w1[j] + r1 * b1[j]
+                     + f2 * w2[j] + r2 * b2[j] + f3 * w3[j] + r3 * b3[j])
+                pj, wj = prow[j], wb[j]
+                lj = (one_minus_wi - wj) * pj + wi * pb[j]
+                out[j] = g * (one_minus_wi - wj)
+                acc_w += g * (pb[j] - pj)
+                gw[j] -= g * pj
+                gp[j] += g * wi
+                d0[j] += f0 * lj
+                d1[j] += f1 * lj
+                d2[j] += f2 * lj
+                d3[j] += f3 * lj
+                a0 += b0[j] * lj
+                a1 += b1[j] * lj
+                a2 += b2[j] * lj
+                a3 += b3[j] * lj
+            # the diagonal: G_ii = 0 and L_ii = 0, so take back what the pass added at j = i
+            pi = prow[i]
+            gii = (grow[i] + f0 * r0 + r0 * b0[i] + f1 * r1 + r1 * b1[i]
+                   + f2 * r2 + r2 * b2[i] + f3 * r3 + r3 * b3[i])
+            lii = (one_minus_wi - wi) * pi + wi * pb[i]
+            out[i] = zero
+            gw[i] += acc_w - gii * (pb[i] - pi) + gii * pi
+            gp[i] -= gii * wi
+            d0[i] += a0 - b0[i] * lii - f0 * lii
+            d1[i] += a1 - b1[i] * lii - f1 * lii
+            d2[i] += a2 - b2[i] * lii - f2 * lii
+            d3[i] += a3 - b3[i] * lii - f3 * lii
 
 
 def _erase_write_forward(memory, w, erase, vector, out):  # pragma: no cover - compiled

@@ -86,8 +86,7 @@ class DenseLink(torch.autograd.Function):
         if _use_kernels(prev_link):
             args = [t.detach().contiguous() for t in (prev_link, write_weights, prev_precedence, prev_read_weights)]
             link = torch.empty_like(args[0])
-            forward, backward = torch.empty_like(args[3]), torch.empty_like(args[3])
-            _run("link_forward", *(t.numpy() for t in args), link.numpy(), forward.numpy(), backward.numpy())
+            forward, backward = _run_link_forward(*args, link)
             ctx.save_for_backward(args[0], link, *args[1:])
             ctx.kernels = True
             return link, forward, backward
@@ -111,24 +110,25 @@ class DenseLink(torch.autograd.Function):
         if grad_backward is None:
             grad_backward = torch.zeros_like(wr)
         if ctx.kernels:
+            H = _kernels.HEADS
+            if wr.shape[1] > H:  # the heads past the kernel's, by torch's products
+                grad_link = _gradient_at_link(grad_link, grad_forward[:, H:], wr[:, H:], grad_backward[:, H:])
             has = grad_link is not None
             gl = grad_link.contiguous() if has else prev_link[:1, :1, :1]
-            gf, gb = grad_forward.contiguous(), grad_backward.contiguous()
+            gf, gb, wr_k = (_kernel_heads(t) for t in (grad_forward, grad_backward, wr))
             # (The incoming gradient's buffer is never overwritten, even where it could be: a hook
             # may hold it. `dnc.perf.tune_allocator()` makes the fresh buffer cheap instead.)
-            outs = [torch.empty_like(prev_link), torch.empty_like(w), torch.empty_like(p), torch.empty_like(wr)]
-            _run("link_backward", prev_link.numpy(), w.numpy(), p.numpy(), wr.numpy(), gl.numpy(), has,
+            outs = [torch.empty_like(prev_link), torch.empty_like(w), torch.empty_like(p), torch.empty_like(wr_k)]
+            _run("link_backward", prev_link.numpy(), w.numpy(), p.numpy(), wr_k.numpy(), gl.numpy(), has,
                  gf.numpy(), gb.numpy(), *(o.numpy() for o in outs))
-            return tuple(outs)
-        # Gradient at L_t: grad_link + gF^T wr + wr^T gB, as one batched product of inner size 2R.
-        lhs = torch.cat([grad_forward, wr], dim=1).transpose(1, 2)  # (B, N, 2R)
-        rhs = torch.cat([wr, grad_backward], dim=1)  # (B, 2R, N)
-        if grad_link is None:
-            g = torch.bmm(lhs, rhs)
-        else:
-            g = torch.baddbmm(grad_link, lhs, rhs)  # (B, N, N)
+            grad_wr = outs[3][:, : wr.shape[1]]
+            if wr.shape[1] > H:
+                more = _read_weights_gradient(link, grad_forward[:, H:], grad_backward[:, H:])
+                grad_wr = torch.cat([grad_wr, more], dim=1)
+            return (*outs[:3], grad_wr)
+        g = _gradient_at_link(grad_link, grad_forward, wr, grad_backward)
         g.diagonal(dim1=1, dim2=2).zero_()  # through the (1 - I) mask
-        grad_wr = torch.bmm(grad_forward, link) + torch.bmm(grad_backward, link.transpose(1, 2))  # (B, R, N)
+        grad_wr = _read_weights_gradient(link, grad_forward, grad_backward)
         # w^w: d/dw_i of (1 - w_i - w_j) L_ij + w_i p_j, and of (1 - w_k - w_i) L_ki
         g_prev = g * prev_link  # (B, N, N)
         grad_w = torch.bmm(g, p.unsqueeze(2)).squeeze(2) - g_prev.sum(2) - g_prev.sum(1)
@@ -137,6 +137,43 @@ class DenseLink(torch.autograd.Function):
         scale = (1.0 - w).unsqueeze(2) - w.unsqueeze(1)
         grad_prev_link = g.mul_(scale)
         return grad_prev_link, grad_w, grad_p, grad_wr
+
+
+def _gradient_at_link(grad_link, grad_forward, wr, grad_backward):
+    """`grad_link + gF^T wr + wr^T gB` `[B, N, N]` (before the diagonal mask): what `L_t` gets
+    from `f_t = L_t w^r` and `b_t = L_t^T w^r`, as one batched product of inner size `2R`."""
+    lhs = torch.cat([grad_forward, wr], dim=1).transpose(1, 2)  # (B, N, 2R)
+    rhs = torch.cat([wr, grad_backward], dim=1)  # (B, 2R, N)
+    return torch.bmm(lhs, rhs) if grad_link is None else torch.baddbmm(grad_link, lhs, rhs)
+
+
+def _read_weights_gradient(link, grad_forward, grad_backward):
+    """`gF L_t + gB L_t^T` `[B, R, N]`: what `w^r_{t-1}` gets from `f_t` and `b_t`."""
+    return torch.bmm(grad_forward, link) + torch.bmm(grad_backward, link.transpose(1, 2))
+
+
+def _kernel_heads(t: torch.Tensor) -> torch.Tensor:
+    """`[B, R, N]` as the link kernels take it: `[B, HEADS, N]`, contiguous, zero heads added
+    after the last (their sums are zero and dropped), heads past `HEADS` left out (torch takes them)."""
+    B, R, N = t.shape
+    H = _kernels.HEADS
+    if R >= H:
+        return t[:, :H].contiguous()
+    return torch.cat([t, t.new_zeros(B, H - R, N)], dim=1)
+
+
+def _run_link_forward(prev_link, write_weights, prev_precedence, prev_read_weights, link):
+    """The link kernel's forward into `link` (which may be `prev_link`); returns `(f_t, b_t)`
+    `[B, R, N]`, the heads past the kernel's `HEADS` by torch's products on the new link."""
+    wr = _kernel_heads(prev_read_weights)
+    forward, backward = torch.empty_like(wr), torch.empty_like(wr)
+    _run("link_forward", prev_link.numpy(), write_weights.numpy(), prev_precedence.numpy(), wr.numpy(),
+         link.numpy(), forward.numpy(), backward.numpy())
+    R, H = prev_read_weights.shape[1], _kernels.HEADS
+    if R <= H:
+        return forward[:, :R], backward[:, :R]
+    more_forward, more_backward = directional_weights(link, prev_read_weights[:, H:])
+    return torch.cat([forward, more_forward], dim=1), torch.cat([backward, more_backward], dim=1)
 
 
 PARALLEL_MIN_ELEMENTS = 1 << 16
@@ -217,10 +254,7 @@ def dense_link_(link, write_weights, prev_precedence, prev_read_weights):
     """
     if _use_kernels(link) and link.is_contiguous():
         args = [t.contiguous() for t in (write_weights, prev_precedence, prev_read_weights)]
-        forward, backward = torch.empty_like(args[2]), torch.empty_like(args[2])
-        _run("link_forward", link.numpy(), *(t.numpy() for t in args), link.numpy(), forward.numpy(),
-             backward.numpy())
-        return link, forward, backward
+        return link, *_run_link_forward(link, *args, link)
     w = write_weights
     link.mul_((1.0 - w).unsqueeze(2) - w.unsqueeze(1)).addcmul_(w.unsqueeze(2), prev_precedence.unsqueeze(1))
     link.diagonal(dim1=1, dim2=2).zero_()

@@ -209,8 +209,9 @@ def random_link(g, n=N):
     return L
 
 
-def test_link_update_and_directional_match_loop(g):
-    L_prev, ww, p, wr = random_link(g), simplex(g, B, N), simplex(g, B, N, total=0.8), simplex(g, B, R, N)
+@pytest.mark.parametrize("heads", [R, 1, 4, 6])  # the kernels take four: fewer are padded, more go to torch
+def test_link_update_and_directional_match_loop(g, heads):
+    L_prev, ww, p, wr = random_link(g), simplex(g, B, N), simplex(g, B, N, total=0.8), simplex(g, B, heads, N)
     want_L = loop_link(L_prev, ww, p)
     want_f, want_b = loop_directional(want_L, wr)
     L = Lk.link_update(L_prev, ww, p)
@@ -225,12 +226,24 @@ def test_link_update_and_directional_match_loop(g):
     torch.testing.assert_close(b2, want_b, rtol=0, atol=1e-12)
 
 
-def test_dense_link_function_gradcheck(g):
-    inputs = (random_link(g), simplex(g, B, N), simplex(g, B, N, total=0.8), simplex(g, B, R, N))
+@pytest.mark.parametrize("heads", [R, 1, 4, 6])
+def test_dense_link_function_gradcheck(g, heads):
+    inputs = (random_link(g), simplex(g, B, N), simplex(g, B, N, total=0.8), simplex(g, B, heads, N))
     inputs = tuple(t.requires_grad_() for t in inputs)
     assert torch.autograd.gradcheck(Lk.dense_link, inputs)
     # and when only some outputs are used (None gradients)
     assert torch.autograd.gradcheck(lambda *a: Lk.dense_link(*a)[1], inputs)
+    assert torch.autograd.gradcheck(lambda *a: Lk.dense_link(*a)[0], inputs)
+    # and against the plain equations under autograd, each output's gradient alone and all together
+    weights = [randn(g, *t.shape) for t in Lk.dense_link(*inputs)]
+    for used in ([0], [1], [2], [0, 1, 2]):
+        want = torch.autograd.grad(sum((o * weights[k]).sum() for k, o in enumerate(
+            (Lk.link_update(*inputs[:3]), *Lk.directional_weights(Lk.link_update(*inputs[:3]), inputs[3])))
+            if k in used), inputs, materialize_grads=True)
+        got = torch.autograd.grad(sum((o * weights[k]).sum() for k, o in enumerate(Lk.dense_link(*inputs))
+                                      if k in used), inputs, materialize_grads=True)
+        for a, b in zip(got, want, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
 
 
 def test_link_rows_and_columns_sum_to_at_most_one_with_zero_diagonal(g):
