@@ -150,6 +150,46 @@ def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad
             d3[i] += a3 - b3[i] * lii - f3 * lii
 
 
+def _content_backward(grad, weighting, similarity, strengths, scale, memory_norm, key_norm,
+                      grad_dot, scale_m, scale_k, grad_strengths, grad_scale):  # pragma: no cover - compiled
+    """The content weighting's backward (eq. 3 times a scale `s`) up to its two products with memory.
+
+    Given the gradient `grad` at `s softmax(beta D)` with `D = dot / (|k| |M_i| + eps)`, and the
+    forward's `weighting = softmax(beta D)`, `similarity = D`: `grad_scale = sum_n grad w`,
+    `g_z = w (s grad - s grad_scale)` (the softmax's backward), `grad_strengths = sum_n g_z D`,
+    `grad_dot = beta g_z / (|k| |M_n| + eps)`, and the norms' scales `scale_k = -sum_n grad_dot D
+    |M_n| / |k|`, `scale_m = -sum_h grad_dot D |k| / |M_n|`. Shapes: grad, weighting,
+    similarity, grad_dot `[B, H, N]`; strengths, scale, key_norm, scale_k, grad_strengths,
+    grad_scale `[B, H]`; memory_norm, scale_m `[B, N]`.
+    """
+    B, H, N = grad.shape
+    zero, eps = grad.dtype.type(0.0), grad.dtype.type(EPSILON)
+    for b in prange(B):
+        mn = memory_norm[b]
+        sm = scale_m[b]
+        for n in range(N):
+            sm[n] = zero
+        for h in range(H):
+            g, w, d, gd = grad[b, h], weighting[b, h], similarity[b, h], grad_dot[b, h]
+            s, beta, kn = scale[b, h], strengths[b, h], key_norm[b, h]
+            gs = zero
+            for n in range(N):
+                gs += g[n] * w[n]
+            acc_beta = acc_k = zero
+            for n in range(N):
+                gz = w[n] * (s * g[n] - s * gs)
+                acc_beta += gz * d[n]
+                gdn = beta * gz / (kn * mn[n] + eps)
+                gd[n] = gdn
+                acc_k -= gdn * d[n] * mn[n]
+                sm[n] -= gdn * d[n] * kn
+            grad_scale[b, h] = gs
+            grad_strengths[b, h] = acc_beta
+            scale_k[b, h] = acc_k / kn
+        for n in range(N):
+            sm[n] /= mn[n]
+
+
 def _erase_write_forward(memory, w, erase, vector, out):  # pragma: no cover - compiled
     """`out = memory (1 - w e^T) + w v^T`. Shapes: memory, out `[B, N, W]`; w `[B, N]`; e, v `[B, W]`.
     `out` may be `memory` itself (through a scratch row, as in `_link_forward`)."""
@@ -413,7 +453,7 @@ _stable_order_kernel = _compile(_stable_order)  # called by the usage kernel (a 
 
 KERNELS = {
     fn.__name__.lstrip("_"): _compile(fn)
-    for fn in (_link_forward, _link_backward, _erase_write_forward, _erase_write_backward,
+    for fn in (_link_forward, _link_backward, _content_backward, _erase_write_forward, _erase_write_backward,
                _sparse_mix_forward, _sparse_mix_backward, _usage_allocation_forward,
                _usage_allocation_backward)
 }

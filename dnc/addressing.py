@@ -130,6 +130,15 @@ def _content_backward(grad, memory, keys, strengths, scale, similarity, memory_n
     grad_strengths [B, H], grad_scale [B, H])`, where the memory's gradient is
     `grad_dot^T k + M * scale_m` (left to the caller, which may add more to the same product)."""
     weighting = torch.softmax(similarity * strengths.unsqueeze(-1), dim=-1)  # (B, H, N)
+    if _use_kernels(grad):  # the rest, on [B, H, N], [B, H] and [B, N], as one kernel call
+        args = [t.contiguous() for t in (grad, weighting, similarity, strengths, scale, memory_norm, key_norm)]
+        grad_dot = torch.empty_like(args[0])
+        scale_m, scale_k, grad_strengths, grad_scale = (torch.empty_like(t) for t in (memory_norm, key_norm,
+                                                                                       key_norm, key_norm))
+        _run("content_backward", *(t.numpy() for t in (*args, grad_dot, scale_m, scale_k, grad_strengths,
+                                                       grad_scale)))
+        grad_keys = torch.bmm(grad_dot, memory).addcmul_(keys, scale_k.unsqueeze(-1))
+        return grad_dot, scale_m, grad_keys, grad_strengths, grad_scale
     grad_scale = (grad * weighting).sum(-1)
     grad_w = grad * scale.unsqueeze(-1)
     grad_z = weighting * (grad_w - (grad_w * weighting).sum(-1, keepdim=True))  # softmax backward
