@@ -246,6 +246,19 @@ def test_dense_link_function_gradcheck(g, heads):
             torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("heads", [R, 1, 4, 6])
+def test_dense_link_in_place_overwrites_the_link_with_the_same_values(g, heads):
+    """`dense_link_` (steps without autograd) writes `L_t` into `L_{t-1}`'s own tensor and returns
+    what `dense_link` returns, for fewer, exactly four and more heads than the kernels take."""
+    L_prev, ww, p, wr = random_link(g), simplex(g, B, N), simplex(g, B, N, total=0.8), simplex(g, B, heads, N)
+    want = Lk.dense_link(L_prev, ww, p, wr)
+    buffer = L_prev.clone()
+    got = Lk.dense_link_(buffer, ww, p, wr)
+    assert got[0].data_ptr() == buffer.data_ptr()
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+
+
 def test_link_rows_and_columns_sum_to_at_most_one_with_zero_diagonal(g):
     n = 13
     L, p = torch.zeros(B, n, n), torch.zeros(B, n)
