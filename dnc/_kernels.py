@@ -47,12 +47,8 @@ def _link_forward(prev_link, w, p, wr, link, fwd, bwd):  # pragma: no cover - co
         row = np.empty(N, dtype=link.dtype)
         wb, pb = w[b], p[b]
         w0, w1, w2, w3 = wr[b, 0], wr[b, 1], wr[b, 2], wr[b, 3]
+        bwd[b] = zero
         b0, b1, b2, b3 = bwd[b, 0], bwd[b, 1], bwd[b, 2], bwd[b, 3]
-        for j in range(N):
-            b0[j] = zero
-            b1[j] = zero
-            b2[j] = zero
-            b3[j] = zero
         for i in range(N):
             wi = wb[i]
             one_minus_wi = one - wi
@@ -102,14 +98,10 @@ def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad
         wb, pb, gw, gp = w[b], p[b], grad_w[b], grad_p[b]
         w0, w1, w2, w3 = wr[b, 0], wr[b, 1], wr[b, 2], wr[b, 3]
         b0, b1, b2, b3 = grad_bwd[b, 0], grad_bwd[b, 1], grad_bwd[b, 2], grad_bwd[b, 3]
+        gw[:] = zero
+        gp[:] = zero
+        grad_wr[b] = zero
         d0, d1, d2, d3 = grad_wr[b, 0], grad_wr[b, 1], grad_wr[b, 2], grad_wr[b, 3]
-        for j in range(N):
-            gw[j] = zero
-            gp[j] = zero
-            d0[j] = zero
-            d1[j] = zero
-            d2[j] = zero
-            d3[j] = zero
         for i in range(N):
             wi = wb[i]
             one_minus_wi = one - wi

@@ -259,6 +259,28 @@ def test_dense_link_in_place_overwrites_the_link_with_the_same_values(g, heads):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
 
 
+def test_dense_link_split_across_threads_matches_the_plain_equations(g):
+    """Above `PARALLEL_MIN_ELEMENTS` the kernels split the batch across threads (the calling
+    thread takes the first part): the same values and gradients as the plain equations."""
+    b, n = 3, 160
+    assert b * n * n >= Lk.PARALLEL_MIN_ELEMENTS
+    inputs = tuple(t.requires_grad_() for t in (random_link(g, n)[:1].expand(b, n, n).clone(), simplex(g, b, n),
+                                                simplex(g, b, n, total=0.8), simplex(g, b, 4, n)))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        got = Lk.dense_link(*inputs)
+        weights = [randn(g, *t.shape) for t in got]
+        got_grads = torch.autograd.grad(sum((o * wt).sum() for o, wt in zip(got, weights, strict=True)), inputs)
+    finally:
+        torch.set_num_threads(threads)
+    link = Lk.link_update(*inputs[:3])
+    want = (link, *Lk.directional_weights(link, inputs[3]))
+    want_grads = torch.autograd.grad(sum((o * wt).sum() for o, wt in zip(want, weights, strict=True)), inputs)
+    for a, c in zip((*got, *got_grads), (*want, *want_grads), strict=True):
+        torch.testing.assert_close(a, c, rtol=0, atol=1e-12)
+
+
 def test_link_rows_and_columns_sum_to_at_most_one_with_zero_diagonal(g):
     n = 13
     L, p = torch.zeros(B, n, n), torch.zeros(B, n)
