@@ -7,14 +7,20 @@ with a baseline run in the same process: `reference_forward` below, a straightfo
 DNC written from the equations and left to autograd (it shares the `DNC`'s weights, and its
 outputs are checked against the `DNC`'s before anything is timed).
 
-    python bench/bench_dnc.py                  # 2 threads, 16 timesteps, best of 3
-    python bench/bench_dnc.py --threads 1 --repeats 5
-    python bench/bench_dnc.py --quick          # B = 32 only, fewer repeats
+    python bench/bench_dnc.py                  # 2 threads, 16 timesteps, 5 rounds
+    python bench/bench_dnc.py --threads 1 --repeats 9
+    python bench/bench_dnc.py --quick          # B = 32 only, 3 rounds
     python bench/bench_dnc.py --memory_only    # the saved-bytes counts only, no timing
     GOMP_SPINCOUNT=300000 python bench/bench_dnc.py   # libgomp's default spin (the benchmark sets 10000)
 
-Time: the best (minimum) of `--repeats` forward+backward passes over `--steps` timesteps,
-divided by the timesteps, after one warm-up pass (which also compiles the Numba kernels).
+Time: forward+backward passes over `--steps` timesteps, divided by the timesteps, after one
+warm-up pass each (which also compiles the Numba kernels). The configurations of a group (B = 1
+or 32 at N = 256, with the reference first; N = 1024) are timed in rounds, one pass of each per
+round, the order alternating, so that every configuration meets the same load (on a shared
+machine the load changes from one minute to the next, and configurations timed one after another
+gave ratios that moved by several percent from one run to the next). Printed: the best and the
+median of the `--repeats` rounds, and `paired`, the median over the rounds of the time relative
+to the group's first configuration in the same round (the steadiest ratio).
 Activation memory: the bytes of the distinct tensor storages autograd keeps for backward
 (counted with `dnc.perf.count_saved`, which also sees what a memory checkpoint's tape holds),
 divided by the timesteps; on CUDA also the peak allocated memory. The counts do not depend on the
@@ -25,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -92,32 +99,54 @@ def saved_bytes(run, model) -> int:
     return counted.nbytes, out
 
 
-def measure(name, model, forward, B, T, X, repeats, device, timed=True):
+def measure_group(configs, B, T, X, repeats, device, timed=True):
+    """Time `configs` (`(name, model, forward)`) at batch `B`, their passes interleaved.
+
+    After one warm-up pass each (which also compiles the kernels), every round times one
+    forward+backward pass of each configuration, in an order that alternates from round to round,
+    so that all of them meet the same load on a shared machine: the ratios between them are then
+    far steadier than those of configurations timed one after another. Returns one row per
+    configuration: best and median ms per timestep, the median over rounds of the time relative to
+    the first configuration (`paired`), saved MiB per timestep, and the CUDA peak.
+    """
     x = torch.randn(T, B, X, device=device, generator=None)
-    if not timed:
-        nbytes, y = saved_bytes(lambda: forward(model, x), model)
-        del y
-        return dict(name=name, B=B, ms=None, median_ms=None, mib=nbytes / T / 2**20, peak_mib=None)
-    forward(model, x).sum().backward()  # warm-up (compiles kernels)
-    model.zero_grad(set_to_none=True)
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+
+    def one_pass(model, forward):
         y = forward(model, x)
         y.sum().backward()
         if device.type == "cuda":
             torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
         model.zero_grad(set_to_none=True)
+
+    times = {name: [] for name, _, _ in configs}
+    if timed:
+        for _, model, forward in configs:
+            one_pass(model, forward)
+        for round_ in range(repeats):
+            for name, model, forward in (configs if round_ % 2 == 0 else configs[::-1]):
+                t0 = time.perf_counter()
+                one_pass(model, forward)
+                times[name].append(time.perf_counter() - t0)
+    rows = []
+    first = times[configs[0][0]]
+    for name, model, forward in configs:
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+        nbytes, y = saved_bytes(lambda: forward(model, x), model)  # noqa: B023 - called at once
+        if timed and device.type == "cuda":
+            y.sum().backward()
+            model.zero_grad(set_to_none=True)
         del y
-    nbytes, y = saved_bytes(lambda: forward(model, x), model)
-    del y
-    peak = torch.cuda.max_memory_allocated() / T if device.type == "cuda" else None
-    return dict(name=name, B=B, ms=min(times) / T * 1e3, median_ms=sorted(times)[len(times) // 2] / T * 1e3,
-                mib=nbytes / T / 2**20, peak_mib=None if peak is None else peak / 2**20)
+        peak = torch.cuda.max_memory_allocated() / T if timed and device.type == "cuda" else None
+        t = times[name]
+        row = dict(name=name, B=B, ms=None, median_ms=None, paired=None, mib=nbytes / T / 2**20,
+                   peak_mib=None if peak is None else peak / 2**20)
+        if timed:
+            row.update(ms=min(t) / T * 1e3, median_ms=statistics.median(t) / T * 1e3,
+                       paired=statistics.median(a / b for a, b in zip(t, first, strict=True)))
+        rows.append(row)
+    return rows
 
 
 def dnc_forward(model, x):
@@ -128,8 +157,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=2, help="torch (and Numba) threads")
     ap.add_argument("--steps", type=int, default=16, help="timesteps per pass")
-    ap.add_argument("--repeats", type=int, default=3, help="timed passes; the best is reported")
-    ap.add_argument("--quick", action="store_true", help="B = 32 only, 2 repeats")
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="timed passes of each configuration (interleaved); the best and the median are reported")
+    ap.add_argument("--quick", action="store_true", help="B = 32 only, 3 repeats")
     ap.add_argument("--memory_checkpoint", type=int, default=8,
                     help="the spacing S of the configurations that keep the memory every S steps only")
     ap.add_argument("--gpu", action="store_true", help="run on CUDA (when available)")
@@ -141,11 +171,11 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     tuned = False if a.no_tune_allocator else tune_allocator()
     device = torch.device("cuda" if a.gpu and torch.cuda.is_available() else "cpu")
-    repeats = 2 if a.quick else a.repeats
+    repeats = 3 if a.quick else a.repeats
     T, X, Y, H, W, R = a.steps, 32, 32, 256, 64, 4
     print(f"DNC benchmark: {device}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"T={T}, X={X}, H={H}, W={W}, R={R}, malloc tuned: {tuned}, "
-          + (f"best of {repeats}" if timed else "saved bytes only, nothing timed"))
+          + (f"{repeats} interleaved rounds" if timed else "saved bytes only, nothing timed"))
     print(f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} at start, "
           f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT')}")
 
@@ -163,24 +193,23 @@ def main(argv=None) -> int:
 
     rows = []
     batches = [32] if a.quick else [1, 32]
-
-    def run(name, model, forward, B):
-        rows.append(measure(name, model, forward, B, T, X, repeats, device, timed))
-
     S = a.memory_checkpoint
+    for B in batches:  # each group's passes interleaved; the first of a group is its baseline
+        rows += measure_group([
+            ("N=256 reference (autograd)", build(256), reference_forward),
+            ("N=256 dense (fused)", build(256), dnc_forward),
+            ("N=256 sparse K=8", build(256, sparse_k=8), dnc_forward),
+            (f"N=256 dense, checkpoint {S}", build(256, memory_checkpoint=S), dnc_forward),
+            (f"N=256 sparse K=8, checkpoint {S}", build(256, sparse_k=8, memory_checkpoint=S), dnc_forward),
+        ], B, T, X, repeats, device, timed)
     for B in batches:
-        run("N=256 reference (autograd)", build(256), reference_forward, B)
-        run("N=256 dense (fused)", build(256), dnc_forward, B)
-        run("N=256 sparse K=8", build(256, sparse_k=8), dnc_forward, B)
-        run(f"N=256 dense, checkpoint {S}", build(256, memory_checkpoint=S), dnc_forward, B)
-        run(f"N=256 sparse K=8, checkpoint {S}", build(256, sparse_k=8, memory_checkpoint=S), dnc_forward, B)
-    for B in batches:
-        run("N=1024 dense (fused)", build(1024), dnc_forward, B)
-        run("N=1024 sparse K=8", build(1024, sparse_k=8), dnc_forward, B)
+        rows += measure_group([("N=1024 dense (fused)", build(1024), dnc_forward),
+                               ("N=1024 sparse K=8", build(1024, sparse_k=8), dnc_forward)],
+                              B, T, X, repeats, device, timed)
 
     print()
     if timed:
-        print(f"{'configuration':30s} {'B':>3s} {'ms/step':>9s} {'median':>9s} {'steps/s':>9s} "
+        print(f"{'configuration':30s} {'B':>3s} {'ms/step':>9s} {'median':>9s} {'paired':>7s} {'steps/s':>9s} "
               f"{'saved MiB/step':>15s}" + ("  peak MiB/step" if device.type == "cuda" else ""))
     else:
         print(f"{'configuration':30s} {'B':>3s} {'saved MiB/step':>15s} {'saved KiB/step':>15s}")
@@ -188,8 +217,8 @@ def main(argv=None) -> int:
         if not timed:
             print(f"{r['name']:30s} {r['B']:3d} {r['mib']:15.2f} {r['mib'] * 1024:15.1f}")
             continue
-        line = (f"{r['name']:30s} {r['B']:3d} {r['ms']:9.2f} {r['median_ms']:9.2f} {r['B'] * 1e3 / r['ms']:9.0f} "
-                f"{r['mib']:15.2f}")
+        line = (f"{r['name']:30s} {r['B']:3d} {r['ms']:9.2f} {r['median_ms']:9.2f} {r['paired']:7.3f} "
+                f"{r['B'] * 1e3 / r['ms']:9.0f} {r['mib']:15.2f}")
         if r["peak_mib"] is not None:
             line += f"  {r['peak_mib']:14.2f}"
         print(line)
@@ -209,6 +238,9 @@ def main(argv=None) -> int:
         sparse = get("N=256 sparse K=8", B)
         d4, s4 = get("N=1024 dense (fused)", B), get("N=1024 sparse K=8", B)
         dense_c, sparse_c = get(f"N=256 dense, checkpoint {S}", B), get(f"N=256 sparse K=8, checkpoint {S}", B)
+        if timed:
+            print(f"  B={B:2d}: dense fused vs reference, median of the rounds' own ratios: "
+                  f"{1 / dense['paired']:.2f}x faster")
         for label, slow, fast in (("dense fused vs reference", ref, dense), ("N=256  sparse vs dense", dense, sparse),
                                   (f"N=256  dense, checkpoint {S} vs dense", dense, dense_c),
                                   (f"N=256  sparse, checkpoint {S} vs sparse", sparse, sparse_c),
