@@ -137,19 +137,18 @@ def _content_backward(grad, memory, keys, strengths, scale, similarity, memory_n
                                                                                        key_norm, key_norm))
         _run("content_backward", *(t.numpy() for t in (*args, grad_dot, scale_m, scale_k, grad_strengths,
                                                        grad_scale)))
-        grad_keys = torch.bmm(grad_dot, memory).addcmul_(keys, scale_k.unsqueeze(-1))
-        return grad_dot, scale_m, grad_keys, grad_strengths, grad_scale
-    grad_scale = (grad * weighting).sum(-1)
-    grad_w = grad * scale.unsqueeze(-1)
-    grad_z = weighting * (grad_w - (grad_w * weighting).sum(-1, keepdim=True))  # softmax backward
-    grad_strengths = (grad_z * similarity).sum(-1)
-    grad_sim = grad_z.mul_(strengths.unsqueeze(-1))
-    # cosine similarity: dot / denominator
-    grad_dot = grad_sim.div_(key_norm.unsqueeze(2) * memory_norm.unsqueeze(1) + EPSILON)  # (B, H, N)
-    grad_den = -grad_dot * similarity
-    scale_k = (grad_den * memory_norm.unsqueeze(1)).sum(-1) / key_norm  # (B, H)
+    else:
+        grad_scale = (grad * weighting).sum(-1)
+        grad_w = grad * scale.unsqueeze(-1)
+        grad_z = weighting * (grad_w - (grad_w * weighting).sum(-1, keepdim=True))  # softmax backward
+        grad_strengths = (grad_z * similarity).sum(-1)
+        grad_sim = grad_z.mul_(strengths.unsqueeze(-1))
+        # cosine similarity: dot / denominator
+        grad_dot = grad_sim.div_(key_norm.unsqueeze(2) * memory_norm.unsqueeze(1) + EPSILON)  # (B, H, N)
+        grad_den = -grad_dot * similarity
+        scale_k = (grad_den * memory_norm.unsqueeze(1)).sum(-1) / key_norm  # (B, H)
+        scale_m = (grad_den * key_norm.unsqueeze(2)).sum(1) / memory_norm  # (B, N)
     grad_keys = torch.bmm(grad_dot, memory).addcmul_(keys, scale_k.unsqueeze(-1))
-    scale_m = (grad_den * key_norm.unsqueeze(2)).sum(1) / memory_norm  # (B, N)
     return grad_dot, scale_m, grad_keys, grad_strengths, grad_scale
 
 
