@@ -1,15 +1,17 @@
-"""Fused CPU kernels (Numba): the dense link (one pass over `[B, N, N]` each way), the
-erase-and-write, the sparse link's directional weightings (with the read modes' mix), and the
-usage and allocation (retention, usage, the sort and the allocation's products in one call).
+"""Fused CPU kernels (Numba): the dense link (one pass over `[B, N, N]` each way, four read
+heads at a time), the erase-and-write, the sparse link's directional weightings (with the read
+modes' mix), the content weighting's backward after its softmax, and the usage and allocation
+(retention, usage, the sort and the allocation's products in one call).
 
-`DenseLink`, `SparseLink` (dnc/link.py), `EraseAndWrite`, `WeightedWrite` and `UsageAllocation`
-(dnc/addressing.py) call these for contiguous CPU tensors when Numba is importable, and fall back
-to batched torch operations otherwise (CUDA, or no Numba). Each link kernel works on one row
-`L[b, i, :]` at a time, so the row stays in the cache while every quantity that needs it is
-computed; every kernel works sample by sample, so a batch split across threads never has two
-threads write the same output. The mathematics is that of the plain functions (`link.link_update`,
-`link.directional_weights`, `addressing.erase_and_write`, `retention`, `usage`, `allocation`); the
-tests compare them.
+`DenseLink`, `SparseLink` (dnc/link.py), `EraseAndWrite`, `WeightedWrite`, `WeightedRead`,
+`WeightedContent` and `UsageAllocation` (dnc/addressing.py) call these for contiguous CPU tensors
+when Numba is importable, and fall back to batched torch operations otherwise (CUDA, or no
+Numba). Each link kernel works on one row `L[b, i, :]` at a time, so the row stays in the cache
+while every quantity that needs it is computed; every kernel works sample by sample, so a batch
+split across threads never has two threads write the same output. The mathematics is that of the
+plain functions (`link.link_update`, `link.directional_weights`, `addressing.erase_and_write`,
+`retention`, `usage`, `allocation`, the content weighting's torch backward); the tests compare
+them.
 
 The kernels are serial and release the GIL (`nogil`); `link._run` splits large batches across a
 few Python threads. (Numba's own `parallel=True` was tried first: its OpenMP workers spin
