@@ -176,8 +176,23 @@ def _run_link_forward(prev_link, write_weights, prev_precedence, prev_read_weigh
     return torch.cat([forward, more_forward], dim=1), torch.cat([backward, more_backward], dim=1)
 
 
-PARALLEL_MIN_ELEMENTS = 1 << 16
-"""Kernels split the batch across threads only above this many elements of their big operand."""
+SPLIT_MIN_ELEMENTS = {
+    "link_forward": 1 << 20, "link_backward": 1 << 20,
+    "sparse_mix_forward": 1 << 18, "sparse_mix_backward": 1 << 18,
+    "erase_write_forward": 1 << 21, "erase_write_backward": 1 << 21,
+}
+"""The size (elements of its first array) from which a kernel splits its batch across threads;
+the kernels not named here never split. Handing a part to a pool thread costs a few tenths of a
+millisecond inside the model (waking the other core), so only calls that take longer gain:
+timed inside the dense model at B = 32, N = 256 (ms per step, split against serial), the link's
+backward 2.7 against 3.1, its forward 1.6-1.8 against 1.8-2.3, but the erase-and-write (`[32, 256,
+64]`) 0.52-0.57 against 0.24-0.29 forward and 0.61-0.63 against 0.44 backward; in the sparse
+model the directional mix (`[32, 256, 8]`) 0.53 against 0.38 and 0.83 against 0.54, where at N =
+1024 (`[32, 1024, 8]`) splitting gains (1.37 against 1.49, 2.11 against 2.60), as it does for the
+erase-and-write of `[32, 1024, 64]` (0.93 against 1.04, 1.50 against 1.65); the content
+weighting's backward (`[32, 4, 1024]`) 0.96 against 0.73. (The next split call then pays the
+wake-up instead: against splitting everything from `2^16` elements on, these sizes took the
+sparse N = 256 step's kernels from 3.0-4.3 to 2.4-2.5 ms per step, the dense step's barely.)"""
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
@@ -221,7 +236,7 @@ def _run(name: str, *args) -> None:
     kernel = _kernels.KERNELS[name]
     big = args[0]
     threads = min(torch.get_num_threads(), big.shape[0])
-    if threads < 2 or big.size < PARALLEL_MIN_ELEMENTS:
+    if threads < 2 or big.size < SPLIT_MIN_ELEMENTS.get(name, big.size + 1):
         kernel(*args)
         return
     if _POOL is None or _POOL_SIZE != threads - 1:

@@ -393,6 +393,32 @@ def test_in_place_steps_refuse_autograd():
 
 
 @pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])
+def test_kernels_split_across_threads_give_exactly_the_serial_values(kw, monkeypatch):
+    """Every kernel split across two threads (each sample's arithmetic is the same, whichever
+    thread runs it): the outputs and gradients equal the serial run's bit for bit."""
+    model, x = make(**kw), inputs(5, 3)
+
+    def run():
+        y, _ = model(x)
+        return [y, *torch.autograd.grad(y.pow(2).sum(), list(model.parameters()))]
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        monkeypatch.setattr(Lk, "SPLIT_MIN_ELEMENTS", {})
+        serial = run()
+        monkeypatch.setattr(Lk, "SPLIT_MIN_ELEMENTS", dict.fromkeys(Lk._kernels.KERNELS, 0))
+        monkeypatch.setattr(Lk, "_POOL", None)
+        monkeypatch.setattr(Lk, "_POOL_SIZE", 0)
+        split = run()
+        assert Lk._POOL is not None  # the pool did run parts
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(split, serial, strict=True):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])
 def test_fused_without_kernels_equals_with_kernels(kw, monkeypatch):
     """The torch code that CUDA runs gives the CPU kernels' values and gradients."""
     model = make(**kw)

@@ -259,11 +259,12 @@ def test_dense_link_in_place_overwrites_the_link_with_the_same_values(g, heads):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
 
 
-def test_dense_link_split_across_threads_matches_the_plain_equations(g):
-    """Above `PARALLEL_MIN_ELEMENTS` the kernels split the batch across threads (the calling
+def test_dense_link_split_across_threads_matches_the_plain_equations(g, monkeypatch):
+    """From `SPLIT_MIN_ELEMENTS` on, the kernels split the batch across threads (the calling
     thread takes the first part): the same values and gradients as the plain equations."""
-    b, n = 3, 160
-    assert b * n * n >= Lk.PARALLEL_MIN_ELEMENTS
+    b, n = 3, 16
+    monkeypatch.setitem(Lk.SPLIT_MIN_ELEMENTS, "link_forward", b * n * n)
+    monkeypatch.setitem(Lk.SPLIT_MIN_ELEMENTS, "link_backward", b * n * n)
     inputs = tuple(t.requires_grad_() for t in (random_link(g, n)[:1].expand(b, n, n).clone(), simplex(g, b, n),
                                                 simplex(g, b, n, total=0.8), simplex(g, b, 4, n)))
     threads = torch.get_num_threads()
