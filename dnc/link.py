@@ -227,16 +227,18 @@ def _use_kernels(t: torch.Tensor) -> bool:
 def _run(name: str, *args) -> None:
     """Run kernel `name` on `args` (numpy arrays with the batch first, and scalars).
 
-    With `torch.get_num_threads() > 1` and a large first array, the batch is split into that many
-    contiguous parts that run at once (the kernels release the GIL): the first on the calling
-    thread, the others on a pool's threads. (Handing every part to the pool and waiting cost
-    about 0.15 ms per call more: a 0.1 ms erase-and-write took 0.27 ms.)
+    With `torch.get_num_threads() > 1` and a first array of at least `SPLIT_MIN_ELEMENTS[name]`
+    elements (kernels not named there never split), the batch is split into that many contiguous
+    parts that run at once (the kernels release the GIL): the first on the calling thread, the
+    others on a pool's threads. (Handing every part to the pool and waiting cost about 0.15 ms
+    per call more: a 0.1 ms erase-and-write took 0.27 ms.)
     """
     global _POOL, _POOL_SIZE
     kernel = _kernels.KERNELS[name]
     big = args[0]
     threads = min(torch.get_num_threads(), big.shape[0])
-    if threads < 2 or big.size < SPLIT_MIN_ELEMENTS.get(name, big.size + 1):
+    split_from = SPLIT_MIN_ELEMENTS.get(name)
+    if threads < 2 or split_from is None or big.size < split_from:
         kernel(*args)
         return
     if _POOL is None or _POOL_SIZE != threads - 1:
