@@ -434,6 +434,153 @@ def _usage_allocation_backward(prev_usage, w, wr, free_gates, gate, u, phi, grad
             grad_free_gates[b, r] = acc
 
 
+def _sigmoid(x, one):  # pragma: no cover - compiled (called by the kernels below)
+    """`1 / (1 + exp(-x))`, as torch's CPU sigmoid (`one`: 1 in `x`'s type)."""
+    return one / (one + np.exp(-x))
+
+
+def _softmax3(x):  # pragma: no cover - compiled (called by the kernels below)
+    """The softmax of the three values `x[0:3]` (a read head's modes), after subtracting their maximum."""
+    m = max(x[0], max(x[1], x[2]))
+    e0, e1, e2 = np.exp(x[0] - m), np.exp(x[1] - m), np.exp(x[2] - m)
+    total = e0 + e1 + e2
+    return e0 / total, e1 / total, e2 / total
+
+
+def _interface_forward(xi, clip, R, W, read_keys, read_strengths, write_key, write_strength, erase,
+                       write_vector, free_gates, allocation_gate, write_gate, read_modes,
+                       write_allocation_gate, write_content_gate):  # pragma: no cover - compiled
+    """The clipped interface vector's parts (eq. 2; `dnc.squash_interface`), one sample at a time.
+
+    `xi [B, R W + 3 W + 5 R + 3]` holds `k^r, beta^r, k^w, beta^w, e, v, f, g^a, g^w, pi` in this
+    order; `clip` bounds it (`inf`: no clip). Keys and the write vector are copied, the strengths
+    are `1 + softplus`, `e`, `f`, `g^a`, `g^w` sigmoids, the read modes `[B, R, 3]` a softmax over
+    each head's three, and `write_allocation_gate = g^w g^a`, `write_content_gate = g^w (1 - g^a)`
+    (`[B, 1]`). The other outputs have the shapes of `squash_interface`'s.
+    """
+    B = xi.shape[0]
+    one = xi.dtype.type(1.0)
+    threshold = xi.dtype.type(20.0)  # torch's softplus returns x itself above it
+    o_bs = R * W  # offsets of the parts
+    o_kw = o_bs + R
+    o_bw = o_kw + W
+    o_e = o_bw + 1
+    o_v = o_e + W
+    o_f = o_v + W
+    o_ga = o_f + R
+    o_pi = o_ga + 2
+    bound = xi.dtype.type(clip)
+    for b in prange(B):
+        x = np.minimum(np.maximum(xi[b], -bound), bound)
+        for r in range(R):
+            for j in range(W):
+                read_keys[b, r, j] = x[r * W + j]
+            z = x[o_bs + r]
+            read_strengths[b, r] = one + (z if z > threshold else np.log1p(np.exp(z)))
+            free_gates[b, r] = _sigmoid(x[o_f + r], one)
+            read_modes[b, r, 0], read_modes[b, r, 1], read_modes[b, r, 2] = _softmax3(x[o_pi + 3 * r:o_pi + 3 * r + 3])
+        for j in range(W):
+            write_key[b, 0, j] = x[o_kw + j]
+            erase[b, j] = _sigmoid(x[o_e + j], one)
+            write_vector[b, j] = x[o_v + j]
+        z = x[o_bw]
+        write_strength[b, 0] = one + (z if z > threshold else np.log1p(np.exp(z)))
+        g_a, g_w = _sigmoid(x[o_ga], one), _sigmoid(x[o_ga + 1], one)
+        allocation_gate[b, 0], write_gate[b, 0] = g_a, g_w
+        write_allocation_gate[b, 0], write_content_gate[b, 0] = g_w * g_a, g_w * (one - g_a)
+
+
+def _interface_backward(xi, clip, has_clip, R, W, g_read_keys, g_read_strengths, g_write_key, g_write_strength,
+                        g_erase, g_write_vector, g_free_gates, g_allocation_gate, g_write_gate, g_read_modes,
+                        g_write_allocation_gate, g_write_content_gate, has, grad_xi):  # pragma: no cover
+    """`_interface_forward`'s backward: `grad_xi [B, I]` from the gradients at its twelve outputs
+    (`has[k]` false: output `k` has none, its array may be empty). The squashed values are
+    recomputed from `xi`; with `has_clip`, the gradient passes where `-clip <= xi <= clip`, as
+    torch's clamp."""
+    B = xi.shape[0]
+    one, zero = xi.dtype.type(1.0), xi.dtype.type(0.0)
+    o_bs = R * W
+    o_kw = o_bs + R
+    o_bw = o_kw + W
+    o_e = o_bw + 1
+    o_v = o_e + W
+    o_f = o_v + W
+    o_ga = o_f + R
+    o_pi = o_ga + 2
+    bound = xi.dtype.type(clip)
+    for b in prange(B):
+        x = np.minimum(np.maximum(xi[b], -bound), bound)
+        out = grad_xi[b]
+        for j in range(out.shape[0]):
+            out[j] = zero
+        for r in range(R):
+            if has[0]:
+                for j in range(W):
+                    out[r * W + j] = g_read_keys[b, r, j]
+            if has[1]:  # d oneplus(x) = sigmoid(x)
+                out[o_bs + r] = g_read_strengths[b, r] * _sigmoid(x[o_bs + r], one)
+            if has[6]:
+                s = _sigmoid(x[o_f + r], one)
+                out[o_f + r] = g_free_gates[b, r] * s * (one - s)
+            if has[9]:  # softmax over the three modes
+                p0, p1, p2 = _softmax3(x[o_pi + 3 * r:o_pi + 3 * r + 3])
+                q0, q1, q2 = g_read_modes[b, r, 0], g_read_modes[b, r, 1], g_read_modes[b, r, 2]
+                dot = q0 * p0 + q1 * p1 + q2 * p2
+                out[o_pi + 3 * r], out[o_pi + 3 * r + 1], out[o_pi + 3 * r + 2] = (
+                    p0 * (q0 - dot), p1 * (q1 - dot), p2 * (q2 - dot))
+        for j in range(W):
+            if has[2]:
+                out[o_kw + j] = g_write_key[b, 0, j]
+            if has[4]:
+                s = _sigmoid(x[o_e + j], one)
+                out[o_e + j] = g_erase[b, j] * s * (one - s)
+            if has[5]:
+                out[o_v + j] = g_write_vector[b, j]
+        if has[3]:
+            out[o_bw] = g_write_strength[b, 0] * _sigmoid(x[o_bw], one)
+        # the gates, directly and through g^w g^a and g^w (1 - g^a)
+        g_a, g_w = _sigmoid(x[o_ga], one), _sigmoid(x[o_ga + 1], one)
+        grad_a = g_allocation_gate[b, 0] if has[7] else zero
+        grad_w = g_write_gate[b, 0] if has[8] else zero
+        if has[10]:
+            grad_a += g_write_allocation_gate[b, 0] * g_w
+            grad_w += g_write_allocation_gate[b, 0] * g_a
+        if has[11]:
+            grad_a -= g_write_content_gate[b, 0] * g_w
+            grad_w += g_write_content_gate[b, 0] * (one - g_a)
+        out[o_ga] = grad_a * g_a * (one - g_a)
+        out[o_ga + 1] = grad_w * g_w * (one - g_w)
+        if has_clip:
+            for j in range(out.shape[0]):
+                if not (xi[b, j] >= -bound and xi[b, j] <= bound):
+                    out[j] = zero
+
+
+def _lstm_backward(squashed, c_prev, tanh_c, grad_h, has_grad_h, grad_c, has_grad_c, grad_gates,
+                   grad_c_prev):  # pragma: no cover - compiled
+    """The LSTM cell's backward (`dnc.LSTMGates`) from its saved squashed gates.
+
+    `squashed [B, 4H]` holds `i, f, g, o` (sigmoids, `g` a tanh), `c_t = f c_{t-1} + i g`, `h_t =
+    o tanh(c_t)`; given the gradients at `h_t` and `c_t` (`[B, H]`; absent ones may be empty
+    arrays), writes `grad_gates [B, 4H]` (at the pre-activations) and `grad_c_prev [B, H]`.
+    """
+    B, H = c_prev.shape
+    one, zero = c_prev.dtype.type(1.0), c_prev.dtype.type(0.0)
+    for b in prange(B):
+        sq, gg = squashed[b], grad_gates[b]
+        for j in range(H):
+            i, f, g, o = sq[j], sq[H + j], sq[2 * H + j], sq[3 * H + j]
+            t = tanh_c[b, j]
+            gc = grad_c[b, j] if has_grad_c else zero
+            gh = grad_h[b, j] if has_grad_h else zero
+            gc += gh * o * (one - t * t)
+            gg[j] = gc * g * i * (one - i)
+            gg[H + j] = gc * c_prev[b, j] * f * (one - f)
+            gg[2 * H + j] = gc * i * (one - g * g)
+            gg[3 * H + j] = gh * t * o * (one - o)
+            grad_c_prev[b, j] = gc * f
+
+
 def _compile(fn):
     """A cached, GIL-releasing Numba compilation of `fn` under its public name."""
     name = fn.__name__.lstrip("_")
@@ -444,10 +591,12 @@ def _compile(fn):
 
 
 _stable_order_kernel = _compile(_stable_order)  # called by the usage kernel (a global at compile time)
+_sigmoid = _compile(_sigmoid)  # called by the interface kernels
+_softmax3 = _compile(_softmax3)
 
 KERNELS = {
     fn.__name__.lstrip("_"): _compile(fn)
     for fn in (_link_forward, _link_backward, _content_backward, _erase_write_forward, _erase_write_backward,
                _sparse_mix_forward, _sparse_mix_backward, _usage_allocation_forward,
-               _usage_allocation_backward)
+               _usage_allocation_backward, _interface_forward, _interface_backward, _lstm_backward)
 }

@@ -11,6 +11,7 @@ erase and write (8), link (9), precedence (10), directional weightings (11), rea
 
 from __future__ import annotations
 
+import math
 import warnings
 from contextlib import nullcontext
 from typing import NamedTuple
@@ -138,38 +139,55 @@ def lstm_gates(gates: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torc
 
 
 def _squashed_gates(gates):
-    """`(i, f, g, o)`, `[B, H]` each, from the pre-activations `[B, 4H]`."""
-    i, f, g, o = gates.chunk(4, dim=1)
-    return torch.sigmoid(i), torch.sigmoid(f), torch.tanh(g), torch.sigmoid(o)
+    """`[i, f, g, o]` as one `[B, 4H]` tensor from the pre-activations `[B, 4H]` (sigmoids, `g` a
+    tanh): two operations where four, on `[B, H]` views, cost more in dispatch than in arithmetic."""
+    H = gates.shape[1] // 4
+    squashed = torch.sigmoid(gates)
+    squashed[:, 2 * H:3 * H] = torch.tanh(gates[:, 2 * H:3 * H])
+    return squashed
+
+
+def _lstm_cell(squashed, c):
+    """`(h_t, c_t, tanh(c_t))` from the squashed gates `[B, 4H]` and `c_{t-1} [B, H]`."""
+    i, f, g, o = squashed.chunk(4, dim=1)
+    c = torch.addcmul(f * c, i, g)
+    tanh_c = torch.tanh(c)
+    return o * tanh_c, c, tanh_c
 
 
 def _lstm_gates(gates, c):
     """`(h_t, c_t)` from the gates' pre-activations `[B, 4H]` and `c_{t-1} [B, H]`."""
-    i, f, g, o = _squashed_gates(gates)
-    c = f * c + i * g
-    return o * torch.tanh(c), c
+    return _lstm_cell(_squashed_gates(gates), c)[:2]
 
 
 class LSTMGates(torch.autograd.Function):
     """`(gates [B, 4H], c_{t-1} [B, H]) -> (h_t, c_t)`: an LSTM cell's squashing and products in one
-    Function. The same values as `nn.LSTMCell`'s; it saves the pre-activations and the two cells
-    (`c_t` is the next step's `c_{t-1}`) where autograd keeps about ten `[B, H]` tensors, and
-    recomputes the rest in backward."""
+    Function. The same values as `nn.LSTMCell`'s; it saves the squashed gates, `c_{t-1}` (the
+    previous step's `c_t`) and `tanh(c_t)`, where autograd keeps about ten `[B, H]` tensors. The
+    backward needs no transcendental function: on the CPU it is one kernel (`lstm_backward` in
+    `dnc/_kernels.py`), elsewhere batched torch operations."""
 
     @staticmethod
     def forward(ctx, gates, c_prev):
         ctx.set_materialize_grads(False)
-        h, c = _lstm_gates(gates, c_prev)
-        ctx.save_for_backward(gates, c_prev, c)
+        squashed = _squashed_gates(gates)
+        h, c, tanh_c = _lstm_cell(squashed, c_prev)
+        ctx.save_for_backward(squashed, c_prev, tanh_c)
         return h, c
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_h, grad_c):
-        gates, c_prev, c = ctx.saved_tensors
-        i, f, g, o = _squashed_gates(gates)
-        tanh_c = torch.tanh(c)
-        grad_c = torch.zeros_like(c) if grad_c is None else grad_c.clone()
+        squashed, c_prev, tanh_c = ctx.saved_tensors
+        if Lk._use_kernels(squashed):
+            grads = [t.contiguous() if t is not None else _NO_GRAD[squashed.dtype] for t in (grad_h, grad_c)]
+            args = [t.contiguous() for t in (squashed, c_prev, tanh_c)]
+            grad_gates, grad_c_prev = torch.empty_like(squashed), torch.empty_like(c_prev)
+            Lk._run("lstm_backward", *(t.numpy() for t in args), grads[0].numpy(), grad_h is not None,
+                    grads[1].numpy(), grad_c is not None, grad_gates.numpy(), grad_c_prev.numpy())
+            return grad_gates, grad_c_prev
+        i, f, g, o = squashed.chunk(4, dim=1)
+        grad_c = torch.zeros_like(c_prev) if grad_c is None else grad_c.clone()
         if grad_h is None:
             grad_o = torch.zeros_like(o)
         else:
@@ -178,6 +196,10 @@ class LSTMGates(torch.autograd.Function):
         grad_gates = torch.cat([grad_c * g * i * (1.0 - i), grad_c * c_prev * f * (1.0 - f),
                                 grad_c * i * (1.0 - g * g), grad_o * o * (1.0 - o)], dim=1)
         return grad_gates, grad_c * f
+
+
+_NO_GRAD = {dtype: torch.empty(0, 0, dtype=dtype) for dtype in (torch.float32, torch.float64)}
+"""Stand-ins for an absent gradient in a kernel call (the kernels take a flag and ignore it)."""
 
 
 INTERFACE_PARTS = ("read_keys", "read_strengths", "write_key", "write_strength", "erase", "write_vector",
@@ -190,6 +212,12 @@ def _interface_sizes(read_heads: int, memory_width: int) -> list[int]:
     """The widths of `k^r, beta^r, k^w, beta^w, e, v, f, g^a, g^w, pi` in `xi` (eq. 2)."""
     R, W = read_heads, memory_width
     return [R * W, R, W, 1, W, W, R, 1, 1, 3 * R]
+
+
+def _part_shapes(read_heads: int, memory_width: int) -> list[tuple[int, ...]]:
+    """The shapes after the batch of `INTERFACE_PARTS`."""
+    R, W = read_heads, memory_width
+    return [(R, W), (R,), (1, W), (1,), (W,), (W,), (R,), (1,), (1,), (R, 3), (1,), (1,)]
 
 
 def squash_interface(xi: torch.Tensor, read_heads: int, memory_width: int) -> dict[str, torch.Tensor]:
@@ -214,15 +242,35 @@ def squash_interface(xi: torch.Tensor, read_heads: int, memory_width: int) -> di
     )
 
 
+def _squashed_parts(xi: torch.Tensor, read_heads: int, memory_width: int, clip: float | None) -> tuple:
+    """The clip and `squash_interface`, the parts in `INTERFACE_PARTS` order, each its own tensor
+    (none a view of `xi`): on the CPU one kernel (`interface_forward` in `dnc/_kernels.py`), else
+    torch's operations."""
+    if Lk._use_kernels(xi):
+        B, R, W = xi.shape[0], read_heads, memory_width
+        parts = tuple(xi.new_empty(B, *shape) for shape in _part_shapes(R, W))
+        Lk._run("interface_forward", xi.detach().contiguous().numpy(), math.inf if clip is None else float(clip),
+                R, W, *(t.numpy() for t in parts))
+        return parts
+    if clip is not None:
+        xi = xi.clamp(-clip, clip)
+    parts = squash_interface(xi, read_heads, memory_width)
+    for name in ("read_keys", "write_key", "write_vector"):
+        parts[name] = parts[name].clone(memory_format=torch.contiguous_format)
+    return tuple(parts[name] for name in INTERFACE_PARTS)
+
+
 class SquashedInterface(torch.autograd.Function):
     """The clip and `squash_interface` as one Function: `(xi, R, W, clip) -> ` the parts in
     `INTERFACE_PARTS` order (`clip` None: no clip).
 
     The same values; one graph node where autograd makes about sixteen (the clip, the split, the
     views, six squashing functions, the softmax and the gates' products), which at the DNC's sizes
-    cost more in bookkeeping than in arithmetic. Saves `xi` only (the clip's input, which autograd's
-    clip kept too); the backward recomputes the squashed values it needs. The linear parts are
-    returned as copies (not views of `xi`).
+    cost more in bookkeeping than in arithmetic. On the CPU the forward and the backward are one
+    kernel call each (`interface_forward`, `interface_backward` in `dnc/_kernels.py`; about 90
+    scalar squashings per sample), elsewhere torch's operations. Saves `xi` only (the clip's input,
+    which autograd's clip kept too); the backward recomputes the squashed values it needs. The
+    linear parts are returned as copies (not views of `xi`).
     """
 
     @staticmethod
@@ -230,12 +278,7 @@ class SquashedInterface(torch.autograd.Function):
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(xi)
         ctx.sizes = (read_heads, memory_width, clip)
-        if clip is not None:
-            xi = xi.clamp(-clip, clip)
-        parts = squash_interface(xi, read_heads, memory_width)
-        for name in ("read_keys", "write_key", "write_vector"):
-            parts[name] = parts[name].clone(memory_format=torch.contiguous_format)
-        return tuple(parts[name] for name in INTERFACE_PARTS)
+        return _squashed_parts(xi, read_heads, memory_width, clip)
 
     @staticmethod
     @once_differentiable
@@ -243,6 +286,14 @@ class SquashedInterface(torch.autograd.Function):
         (xi,) = ctx.saved_tensors
         R, W, clip = ctx.sizes
         B = xi.shape[0]
+        if Lk._use_kernels(xi):
+            grad_xi = torch.empty_like(xi, memory_format=torch.contiguous_format)
+            has = np.array([g is not None for g in grads])
+            arrays = [(g.contiguous() if g is not None else xi.new_empty((0,) * (len(shape) + 1))).numpy()
+                      for g, shape in zip(grads, _part_shapes(R, W), strict=True)]
+            Lk._run("interface_backward", xi.contiguous().numpy(), math.inf if clip is None else float(clip),
+                    clip is not None, R, W, *arrays, has, grad_xi.numpy())
+            return grad_xi, None, None, None
         g = dict(zip(INTERFACE_PARTS, grads, strict=True))
         sizes = _interface_sizes(R, W)
         clipped = xi if clip is None else xi.clamp(-clip, clip)
@@ -389,9 +440,11 @@ class DNC(nn.Module):
     def split_interface(self, xi: torch.Tensor) -> dict[str, torch.Tensor]:
         """Clip `xi [B, R*W + 3W + 5R + 3]` to `[-clip, clip]` and split it into the named, squashed
         interface parameters (eq. 2) and the two gates of eq. 7 (`squash_interface`; in the fused
-        variants with autograd, the same values by one Function, `SquashedInterface`)."""
-        if self.fused and torch.is_grad_enabled():
-            parts = SquashedInterface.apply(xi, self.read_heads, self.memory_width, self.clip)
+        variants the same values by `_squashed_parts`, with autograd as one Function,
+        `SquashedInterface`)."""
+        if self.fused:  # the same kernel with and without autograd
+            args = (xi, self.read_heads, self.memory_width, self.clip)
+            parts = SquashedInterface.apply(*args) if torch.is_grad_enabled() else _squashed_parts(*args)
             return dict(zip(INTERFACE_PARTS, parts, strict=True))
         if self.clip is not None:
             xi = xi.clamp(-self.clip, self.clip)

@@ -41,11 +41,16 @@ def test_interface_size_is_471_for_the_thesis_memory():
     assert make().interface_size == R * W + 3 * W + 5 * R + 3
 
 
-def test_lstm_gates_equal_lstm_cell_and_gradcheck():
+@pytest.mark.parametrize("kernels", [True, False])
+def test_lstm_gates_equal_lstm_cell_and_gradcheck(kernels, monkeypatch):
     """The fused step's controller (`nn.LSTMCell`'s two products, then `LSTMGates`) gives
     `nn.LSTMCell`'s `h` and `c` and the same gradients at its parameters and inputs; with autograd
-    off, the same values; and `LSTMGates` passes `gradcheck`."""
+    off, the same values; and `LSTMGates` passes `gradcheck`. With the CPU kernel for its backward
+    and with the torch code that CUDA runs."""
     from dnc.dnc import LSTMGates, lstm_gates
+
+    if not kernels:
+        monkeypatch.setattr(Lk, "_kernels", None)
 
     cell = make().controller
     g = torch.Generator().manual_seed(4)
@@ -73,10 +78,15 @@ def test_lstm_gates_equal_lstm_cell_and_gradcheck():
     assert torch.autograd.gradcheck(LSTMGates.apply, (gates, c0))
 
 
-def test_squashed_interface_matches_the_plain_split_and_gradcheck():
-    """`SquashedInterface` (one Function) against `squash_interface` (autograd): values, the
-    gradient of a random functional of every part and of a few parts alone, and `gradcheck`."""
+@pytest.mark.parametrize("kernels", [True, False])
+def test_squashed_interface_matches_the_plain_split_and_gradcheck(kernels, monkeypatch):
+    """`SquashedInterface` (one Function: on the CPU two kernels, else the torch code that CUDA
+    runs) against `squash_interface` (autograd): values, the gradient of a random functional of
+    every part and of a few parts alone, and `gradcheck`."""
     from dnc.dnc import INTERFACE_PARTS, SquashedInterface, squash_interface
+
+    if not kernels:
+        monkeypatch.setattr(Lk, "_kernels", None)
 
     g = torch.Generator().manual_seed(3)
     xi = (3 * torch.randn(4, DNC(1, 1, memory_width=W, read_heads=R).interface_size, generator=g,
@@ -95,6 +105,49 @@ def test_squashed_interface_matches_the_plain_split_and_gradcheck():
     assert (xi.abs() > clip).any()
     assert torch.autograd.gradcheck(lambda x: SquashedInterface.apply(x, R, W, clip), (xi,))
     assert torch.autograd.gradcheck(lambda x: SquashedInterface.apply(x, R, W, None), (xi,))
+
+
+def test_interface_and_lstm_kernels_in_float32_and_without_autograd():
+    """The float32 compilations of the interface and LSTM kernels against torch's float32
+    functions, with and without the clip, and the fused interface without autograd gives the
+    values it gives with autograd, bit for bit."""
+    from dnc.dnc import INTERFACE_PARTS, LSTMGates, _squashed_parts, squash_interface
+
+    g = torch.Generator().manual_seed(5)
+    size = DNC(1, 1, memory_width=W, read_heads=R).interface_size
+    xi = (12 * torch.randn(6, size, generator=g)).requires_grad_()
+    for clip in (20.0, None):
+        got = _squash(xi, clip)
+        want = squash_interface(xi if clip is None else xi.clamp(-clip, clip), R, W)
+        for a, name in zip(got, INTERFACE_PARTS, strict=True):
+            torch.testing.assert_close(a, want[name], rtol=2e-7, atol=1e-7)
+        weights = [torch.randn(p.shape, generator=g) for p in got]
+        grads = [torch.autograd.grad(sum((p * w).sum() for p, w in zip(parts, weights, strict=True)), xi)[0]
+                 for parts in (_squash(xi, clip), [want[name] for name in INTERFACE_PARTS])]
+        torch.testing.assert_close(grads[0], grads[1], rtol=1e-6, atol=1e-6)
+        with torch.no_grad():
+            for a, b in zip(_squashed_parts(xi, R, W, clip), got, strict=True):
+                assert torch.equal(a, b)
+    gates = (3 * torch.randn(5, 4 * H, generator=g)).requires_grad_()
+    c0 = torch.randn(5, H, generator=g).requires_grad_()
+    h, c = LSTMGates.apply(gates, c0)
+    i, f, gg, o = gates.chunk(4, 1)
+    c_want = torch.sigmoid(f) * c0 + torch.sigmoid(i) * torch.tanh(gg)
+    h_want = torch.sigmoid(o) * torch.tanh(c_want)
+    torch.testing.assert_close(h, h_want, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(c, c_want, rtol=1e-6, atol=1e-6)
+    wh, wc = torch.randn(5, H, generator=g), torch.randn(5, H, generator=g)
+    got = torch.autograd.grad((h * wh + c * wc).sum(), (gates, c0))
+    want = torch.autograd.grad((h_want * wh + c_want * wc).sum(), (gates, c0))
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def _squash(xi, clip):
+    """`SquashedInterface` with the test's sizes."""
+    from dnc.dnc import SquashedInterface
+
+    return SquashedInterface.apply(xi, R, W, clip)
 
 
 @pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])
