@@ -1,17 +1,22 @@
 """Fused CPU kernels (Numba): the dense link (one pass over `[B, N, N]` each way, four read
 heads at a time), the erase-and-write, the sparse link's directional weightings (with the read
-modes' mix), the content weighting's backward after its softmax, and the usage and allocation
-(retention, usage, the sort and the allocation's products in one call).
+modes' mix), the content weighting's cosine similarity (one pass over the memory) and its
+backward after the softmax, the usage and allocation (retention, usage, the sort and the
+allocation's products in one call), the interface vector's squashing both ways, and the LSTM
+cell's backward.
 
 `DenseLink`, `SparseLink` (dnc/link.py), `EraseAndWrite`, `WeightedWrite`, `WeightedRead`,
-`WeightedContent` and `UsageAllocation` (dnc/addressing.py) call these for contiguous CPU tensors
-when Numba is importable, and fall back to batched torch operations otherwise (CUDA, or no
-Numba). Each link kernel works on one row `L[b, i, :]` at a time, so the row stays in the cache
-while every quantity that needs it is computed; every kernel works sample by sample, so a batch
-split across threads never has two threads write the same output. The mathematics is that of the
-plain functions (`link.link_update`, `link.directional_weights`, `addressing.erase_and_write`,
-`retention`, `usage`, `allocation`, the content weighting's torch backward); the tests compare
-them.
+`WeightedContent` and `UsageAllocation` (dnc/addressing.py), `SquashedInterface` and `LSTMGates`
+(dnc/dnc.py) call these for contiguous CPU tensors when Numba is importable, and fall back to
+batched torch operations otherwise (CUDA, or no Numba). Each link kernel works on one row
+`L[b, i, :]` at a time, so the row stays in the cache while every quantity that needs it is
+computed; every kernel works sample by sample, so a batch split across threads never has two
+threads write the same output. The mathematics is that of the plain functions
+(`link.link_update`, `link.directional_weights`, `addressing.erase_and_write`,
+`cosine_similarity`, `retention`, `usage`, `allocation`, `dnc.squash_interface`, the torch code
+of the Functions' backwards); the tests compare them. The squashing kernels call Numba's scalar
+`exp` (no vectorised one without Intel's SVML), so the kernels squash only the interface's few
+values per sample, and the LSTM cell's `[B, 4H]` gates stay with torch.
 
 The kernels are serial and release the GIL (`nogil`); `link._run` splits large batches across a
 few Python threads. (Numba's own `parallel=True` was tried first: its OpenMP workers spin
@@ -142,6 +147,38 @@ def _link_backward(prev_link, w, p, wr, grad_link, has_grad_link, grad_fwd, grad
             d1[i] += a1 - b1[i] * lii - f1 * lii
             d2[i] += a2 - b2[i] * lii - f2 * lii
             d3[i] += a3 - b3[i] * lii - f3 * lii
+
+
+def _content_similarity(similarity, memory, keys, memory_norm, key_norm):  # pragma: no cover - compiled
+    """The cosine similarity of eq. 3, `similarity[b, h, n] = k_h . M_n / (key_norm_h memory_norm_n
+    + eps)`, with `memory_norm [B, N] = sqrt(|M_n|^2 + eps)` and `key_norm [B, H] = sqrt(|k_h|^2 +
+    eps)`. One pass over the memory: each word's norm and its products with every key are taken
+    while it is in the cache (with torch's batched product and norm, which read the memory twice,
+    the content weighting's forward took about 1.3x as long in the model). Shapes: memory `[B, N,
+    W]`, keys `[B, H, W]`, similarity `[B, H, N]`.
+    """
+    B, N, W = memory.shape
+    H = keys.shape[1]
+    zero, eps = memory.dtype.type(0.0), memory.dtype.type(EPSILON)
+    for b in prange(B):
+        for h in range(H):
+            acc = zero
+            for j in range(W):
+                acc += keys[b, h, j] * keys[b, h, j]
+            key_norm[b, h] = np.sqrt(acc + eps)
+        kb = keys[b]
+        for n in range(N):
+            acc = zero
+            row = memory[b, n]
+            for j in range(W):
+                acc += row[j] * row[j]
+            mn = np.sqrt(acc + eps)
+            memory_norm[b, n] = mn
+            for h in range(H):
+                a = zero
+                for j in range(W):
+                    a += kb[h, j] * row[j]
+                similarity[b, h, n] = a / (key_norm[b, h] * mn + eps)
 
 
 def _content_backward(grad, weighting, similarity, strengths, scale, memory_norm, key_norm,
@@ -596,7 +633,7 @@ _softmax3 = _compile(_softmax3)
 
 KERNELS = {
     fn.__name__.lstrip("_"): _compile(fn)
-    for fn in (_link_forward, _link_backward, _content_backward, _erase_write_forward, _erase_write_backward,
-               _sparse_mix_forward, _sparse_mix_backward, _usage_allocation_forward,
+    for fn in (_link_forward, _link_backward, _content_similarity, _content_backward, _erase_write_forward,
+               _erase_write_backward, _sparse_mix_forward, _sparse_mix_backward, _usage_allocation_forward,
                _usage_allocation_backward, _interface_forward, _interface_backward, _lstm_backward)
 }

@@ -90,10 +90,16 @@ def content_weighting(
 def _content_forward(memory, keys, strengths, scale):
     """`scale * C(M, k, beta)` and what `WeightedContent.backward` needs (`[B, H, N]` similarity,
     `[B, N]` and `[B, H]` norms)."""
-    dot = torch.bmm(keys, memory.transpose(1, 2))  # (B, H, N)
-    memory_norm = torch.sqrt(torch.linalg.vector_norm(memory, dim=-1).square() + EPSILON)  # (B, N)
-    key_norm = torch.sqrt(keys.pow(2).sum(-1) + EPSILON)  # (B, H)
-    similarity = dot.div_(key_norm.unsqueeze(2) * memory_norm.unsqueeze(1) + EPSILON)
+    if _use_kernels(memory):  # the products, the norms and the division in one pass over M
+        memory, keys = memory.detach().contiguous(), keys.detach().contiguous()
+        similarity = memory.new_empty(keys.shape[0], keys.shape[1], memory.shape[1])  # (B, H, N)
+        memory_norm, key_norm = memory.new_empty(memory.shape[:2]), memory.new_empty(keys.shape[:2])
+        _run("content_similarity", *(t.numpy() for t in (similarity, memory, keys, memory_norm, key_norm)))
+    else:
+        dot = torch.bmm(keys, memory.transpose(1, 2))  # (B, H, N)
+        memory_norm = torch.sqrt(torch.linalg.vector_norm(memory, dim=-1).square() + EPSILON)  # (B, N)
+        key_norm = torch.sqrt(keys.pow(2).sum(-1) + EPSILON)  # (B, H)
+        similarity = dot.div_(key_norm.unsqueeze(2) * memory_norm.unsqueeze(1) + EPSILON)
     weighting = torch.softmax(similarity * strengths.unsqueeze(-1), dim=-1)
     return weighting.mul_(scale.unsqueeze(-1)), similarity, memory_norm, key_norm
 

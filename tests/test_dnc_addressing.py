@@ -514,6 +514,21 @@ def test_weighted_content_matches_and_gradcheck(g):
     assert torch.autograd.gradcheck(A.WeightedContent.apply, one)
 
 
+def test_weighted_content_in_float32_matches_the_plain_weighting(g):
+    """The float32 compilation of the content kernels (similarity forward, backward after the
+    softmax) against the plain weighting in float32, an empty slot and a zero key included."""
+    M, keys = randn(g, B, N, W).float(), randn(g, B, R, W).float()
+    M[0, 2], keys[1, 0] = 0.0, 0.0
+    beta, scale = (1 + 3 * rand(g, B, R)).float(), rand(g, B, R).float()
+    inputs = tuple(t.requires_grad_() for t in (M, keys, beta, scale))
+    got, want = A.weighted_content(*inputs), scale.unsqueeze(-1) * A.content_weighting(M, keys, beta)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    weight = randn(g, B, R, N).float()
+    grads = [torch.autograd.grad((out * weight).sum(), inputs) for out in (got, want)]
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
 def assert_matches_plain(fused, plain, inputs, g):
     """`fused(*inputs)` against `plain(*inputs)`, two outputs each: the values (also without
     autograd) and the gradients of a random functional of each output alone and of both (where the
