@@ -162,23 +162,24 @@ def _lstm_gates(gates, c):
 
 class LSTMGates(torch.autograd.Function):
     """`(gates [B, 4H], c_{t-1} [B, H]) -> (h_t, c_t)`: an LSTM cell's squashing and products in one
-    Function. The same values as `nn.LSTMCell`'s; it saves the squashed gates, `c_{t-1}` (the
-    previous step's `c_t`) and `tanh(c_t)`, where autograd keeps about ten `[B, H]` tensors. The
-    backward needs no transcendental function: on the CPU it is one kernel (`lstm_backward` in
-    `dnc/_kernels.py`), elsewhere batched torch operations."""
+    Function. The same values as `nn.LSTMCell`'s; it saves the squashed gates and the two cells
+    (`c_t` is the next step's `c_{t-1}`), where autograd keeps about ten `[B, H]` tensors. After
+    `tanh(c_t)` the backward needs no transcendental function: on the CPU it is one kernel
+    (`lstm_backward` in `dnc/_kernels.py`), elsewhere batched torch operations."""
 
     @staticmethod
     def forward(ctx, gates, c_prev):
         ctx.set_materialize_grads(False)
         squashed = _squashed_gates(gates)
-        h, c, tanh_c = _lstm_cell(squashed, c_prev)
-        ctx.save_for_backward(squashed, c_prev, tanh_c)
+        h, c, _ = _lstm_cell(squashed, c_prev)
+        ctx.save_for_backward(squashed, c_prev, c)
         return h, c
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_h, grad_c):
-        squashed, c_prev, tanh_c = ctx.saved_tensors
+        squashed, c_prev, c = ctx.saved_tensors
+        tanh_c = torch.tanh(c)
         if Lk._use_kernels(squashed):
             grads = [t.contiguous() if t is not None else _NO_GRAD[squashed.dtype] for t in (grad_h, grad_c)]
             args = [t.contiguous() for t in (squashed, c_prev, tanh_c)]
