@@ -140,7 +140,8 @@ def lstm_gates(gates: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torc
 
 def _squashed_gates(gates):
     """`[i, f, g, o]` as one `[B, 4H]` tensor from the pre-activations `[B, 4H]` (sigmoids, `g` a
-    tanh): two operations where four, on `[B, H]` views, cost more in dispatch than in arithmetic."""
+    tanh): one sigmoid over all four quarters, then `g`'s quarter overwritten by its tanh, where
+    four operations on `[B, H]` views cost more in dispatch than the wasted quarter's arithmetic."""
     H = gates.shape[1] // 4
     squashed = torch.sigmoid(gates)
     squashed[:, 2 * H:3 * H] = torch.tanh(gates[:, 2 * H:3 * H])
