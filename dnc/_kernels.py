@@ -476,6 +476,23 @@ def _sigmoid(x, one):  # pragma: no cover - compiled (called by the kernels belo
     return one / (one + np.exp(-x))
 
 
+def _oneplus(x, one):  # pragma: no cover - compiled (called by the kernels below)
+    """`1 + softplus(x)`, as torch's (whose softplus returns `x` itself above 20)."""
+    return one + (x if x > 20.0 else np.log1p(np.exp(x)))
+
+
+def _interface_offsets(R, W):  # pragma: no cover - compiled (called by the kernels below)
+    """Where `beta^r, k^w, beta^w, e, v, f, g^a` (then `g^w`) and `pi` start in `xi` (`k^r` at 0)."""
+    o_bs = R * W
+    o_kw = o_bs + R
+    o_bw = o_kw + W
+    o_e = o_bw + 1
+    o_v = o_e + W
+    o_f = o_v + W
+    o_ga = o_f + R
+    return o_bs, o_kw, o_bw, o_e, o_v, o_f, o_ga, o_ga + 2
+
+
 def _softmax3(x):  # pragma: no cover - compiled (called by the kernels below)
     """The softmax of the three values `x[0:3]` (a read head's modes), after subtracting their maximum."""
     m = max(x[0], max(x[1], x[2]))
@@ -497,31 +514,21 @@ def _interface_forward(xi, clip, R, W, read_keys, read_strengths, write_key, wri
     """
     B = xi.shape[0]
     one = xi.dtype.type(1.0)
-    threshold = xi.dtype.type(20.0)  # torch's softplus returns x itself above it
-    o_bs = R * W  # offsets of the parts
-    o_kw = o_bs + R
-    o_bw = o_kw + W
-    o_e = o_bw + 1
-    o_v = o_e + W
-    o_f = o_v + W
-    o_ga = o_f + R
-    o_pi = o_ga + 2
+    o_bs, o_kw, o_bw, o_e, o_v, o_f, o_ga, o_pi = _interface_offsets(R, W)
     bound = xi.dtype.type(clip)
     for b in prange(B):
         x = np.minimum(np.maximum(xi[b], -bound), bound)
         for r in range(R):
             for j in range(W):
                 read_keys[b, r, j] = x[r * W + j]
-            z = x[o_bs + r]
-            read_strengths[b, r] = one + (z if z > threshold else np.log1p(np.exp(z)))
+            read_strengths[b, r] = _oneplus(x[o_bs + r], one)
             free_gates[b, r] = _sigmoid(x[o_f + r], one)
             read_modes[b, r, 0], read_modes[b, r, 1], read_modes[b, r, 2] = _softmax3(x[o_pi + 3 * r:o_pi + 3 * r + 3])
         for j in range(W):
             write_key[b, 0, j] = x[o_kw + j]
             erase[b, j] = _sigmoid(x[o_e + j], one)
             write_vector[b, j] = x[o_v + j]
-        z = x[o_bw]
-        write_strength[b, 0] = one + (z if z > threshold else np.log1p(np.exp(z)))
+        write_strength[b, 0] = _oneplus(x[o_bw], one)
         g_a, g_w = _sigmoid(x[o_ga], one), _sigmoid(x[o_ga + 1], one)
         allocation_gate[b, 0], write_gate[b, 0] = g_a, g_w
         write_allocation_gate[b, 0], write_content_gate[b, 0] = g_w * g_a, g_w * (one - g_a)
@@ -536,14 +543,7 @@ def _interface_backward(xi, clip, has_clip, R, W, g_read_keys, g_read_strengths,
     torch's clamp."""
     B = xi.shape[0]
     one, zero = xi.dtype.type(1.0), xi.dtype.type(0.0)
-    o_bs = R * W
-    o_kw = o_bs + R
-    o_bw = o_kw + W
-    o_e = o_bw + 1
-    o_v = o_e + W
-    o_f = o_v + W
-    o_ga = o_f + R
-    o_pi = o_ga + 2
+    o_bs, o_kw, o_bw, o_e, o_v, o_f, o_ga, o_pi = _interface_offsets(R, W)
     bound = xi.dtype.type(clip)
     for b in prange(B):
         x = np.minimum(np.maximum(xi[b], -bound), bound)
@@ -630,6 +630,8 @@ def _compile(fn):
 _stable_order_kernel = _compile(_stable_order)  # called by the usage kernel (a global at compile time)
 _sigmoid = _compile(_sigmoid)  # called by the interface kernels
 _softmax3 = _compile(_softmax3)
+_oneplus = _compile(_oneplus)
+_interface_offsets = _compile(_interface_offsets)
 
 KERNELS = {
     fn.__name__.lstrip("_"): _compile(fn)
