@@ -18,17 +18,22 @@ of the Functions' backwards); the tests compare them. The squashing kernels call
 `exp` (no vectorised one without Intel's SVML), so the kernels squash only the interface's few
 values per sample, and the LSTM cell's `[B, 4H]` gates stay with torch.
 
-The kernels are serial and release the GIL (`nogil`); `link._run` splits large batches across a
-few Python threads. (Numba's own `parallel=True` was tried first: its OpenMP workers spin
-against torch's, and on a busy 2-core machine a call then took 4-8x longer than serially.)
+Every kernel loops over the batch with `prange` and releases the GIL (`nogil`). `KERNELS` are
+the serial builds (`prange` runs as `range`). The big kernels named in `PARALLEL` also have a
+`parallel=True` build in `PARALLEL_KERNELS`, whose `prange` hands the samples to Numba's threads;
+each sample is still computed by one thread with the serial build's arithmetic, and the tests
+check that both builds give the same bits. `link._run` chooses between them, and falls back to
+splitting the batch across Python threads where Numba's threads do not run on OpenMP.
 """
 
 from __future__ import annotations
 
+import threading
 import types
 
+import numba
 import numpy as np
-from numba import njit, prange  # prange runs as range: the kernels are serial
+from numba import njit, prange  # in the serial builds prange runs as range
 
 from .addressing import EPSILON
 
@@ -618,13 +623,14 @@ def _lstm_backward(squashed, c_prev, tanh_c, grad_h, has_grad_h, grad_c, has_gra
             grad_c_prev[b, j] = gc * f
 
 
-def _compile(fn):
-    """A cached, GIL-releasing Numba compilation of `fn` under its public name."""
-    name = fn.__name__.lstrip("_")
+def _compile(fn, parallel: bool = False):
+    """A cached, GIL-releasing Numba compilation of `fn` under its public name (with `_parallel`
+    appended for the `parallel=True` build, so that the two builds keep separate cache files)."""
+    name = fn.__name__.lstrip("_") + ("_parallel" if parallel else "")
     copy = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
     copy.__qualname__ = name
     copy.__doc__ = fn.__doc__
-    return njit(fastmath=True, cache=True, nogil=True)(copy)
+    return njit(fastmath=True, cache=True, nogil=True, parallel=parallel)(copy)
 
 
 _stable_order_kernel = _compile(_stable_order)  # called by the usage kernel (a global at compile time)
@@ -639,3 +645,39 @@ KERNELS = {
                _erase_write_backward, _sparse_mix_forward, _sparse_mix_backward, _usage_allocation_forward,
                _usage_allocation_backward, _interface_forward, _interface_backward, _lstm_backward)
 }
+
+PARALLEL = ("link_forward", "link_backward", "content_similarity", "erase_write_forward", "erase_write_backward",
+            "sparse_mix_forward", "sparse_mix_backward")
+"""The kernels with a `parallel=True` build: those that pass over `[B, N, N]`, `[B, N, W]` or `[B, N,
+K]`. (The others are small. The parallel builds of the content backward, the interface's and the
+LSTM cell's kernels also gave different bits from their serial builds: LLVM vectorises their
+loops differently once `prange` outlines them.)"""
+
+PARALLEL_KERNELS = {name: _compile(globals()["_" + name], parallel=True) for name in PARALLEL}
+
+
+@njit(cache=True, parallel=True)
+def _probe(x):  # pragma: no cover - compiled
+    for i in prange(x.shape[0]):
+        x[i] = i
+
+
+_THREADS = threading.local()  # the thread count this thread last gave Numba (Numba keeps one per thread)
+
+
+def run_parallel(name: str, threads: int, *args) -> None:
+    """Run the `parallel=True` build of kernel `name` on `threads` of Numba's threads (at most its
+    `NUMBA_NUM_THREADS`)."""
+    threads = min(threads, numba.config.NUMBA_NUM_THREADS)
+    if getattr(_THREADS, "n", None) != threads:
+        numba.set_num_threads(threads)
+        _THREADS.n = threads
+    PARALLEL_KERNELS[name](*args)
+
+
+def threading_layer() -> str:
+    """The threading layer Numba's parallel builds run on (`"omp"`, `"tbb"` or `"workqueue"`),
+    starting it with one tiny parallel call if none has run yet."""
+    _probe(np.zeros(2))
+    return numba.threading_layer()
+

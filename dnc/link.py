@@ -176,35 +176,71 @@ def _run_link_forward(prev_link, write_weights, prev_precedence, prev_read_weigh
     return torch.cat([forward, more_forward], dim=1), torch.cat([backward, more_backward], dim=1)
 
 
+KERNEL_THREADS = "auto"
+"""How a kernel call with a batch of two or more uses `torch.get_num_threads()` threads:
+
+* `"numba"`: the kernels of `_kernels.PARALLEL` run their `parallel=True` builds on Numba's
+  threads, the batch shared among them (the other kernels, which are small, run serially);
+* `"pool"`: from `SPLIT_MIN_ELEMENTS` on, the batch is split into contiguous parts, the first run
+  on the calling thread and the others on a pool of Python threads (the kernels release the GIL);
+* `"serial"`: one thread;
+* `"auto"` (the default): `"numba"` where Numba's threading layer is OpenMP, else `"pool"`.
+
+Every choice gives the same bits (tested). Measured in the model at B = 32, N = 256 (docs/dnc.md,
+"Settings that matter on this machine"): Numba's OpenMP threads made the dense step about 5%
+faster than the pool and the sparse step about 11%, where the pool's hand-off wakes a sleeping
+thread at every call; Numba's `workqueue` layer was slower than both. A child forked after
+Numba's OpenMP threads started uses the pool: GNU OpenMP does not survive a fork."""
+
 SPLIT_MIN_ELEMENTS = {
     "link_forward": 1 << 20, "link_backward": 1 << 20,
     "sparse_mix_forward": 1 << 18, "sparse_mix_backward": 1 << 18,
     "erase_write_forward": 1 << 21, "erase_write_backward": 1 << 21,
 }
-"""The size (elements of its first array) from which a kernel splits its batch across threads;
-the kernels not named here never split. Handing a part to a pool thread costs a few tenths of a
-millisecond inside the model (waking the other core), so only calls that take longer gain:
-timed inside the dense model at B = 32, N = 256 (ms per step, split against serial), the link's
-backward 2.7 against 3.1, its forward 1.6-1.8 against 1.8-2.3, but the erase-and-write (`[32, 256,
-64]`) 0.52-0.57 against 0.24-0.29 forward and 0.61-0.63 against 0.44 backward; in the sparse
-model the directional mix (`[32, 256, 8]`) 0.53 against 0.38 and 0.83 against 0.54, where at N =
-1024 (`[32, 1024, 8]`) splitting gains (1.37 against 1.49, 2.11 against 2.60), as it does for the
-erase-and-write of `[32, 1024, 64]` (0.93 against 1.04, 1.50 against 1.65); the content
-weighting's backward (`[32, 4, 1024]`) 0.96 against 0.73. (The next split call then pays the
-wake-up instead: against splitting everything from `2^16` elements on, these sizes took the
-sparse N = 256 step's kernels from 3.0-4.3 to 2.4-2.5 ms per step, the dense step's barely.)"""
+"""With `KERNEL_THREADS = "pool"`: the size (elements of its first array) from which a kernel
+splits its batch across threads; the kernels not named here never split. Handing a part to a pool
+thread costs a few tenths of a millisecond inside the model (waking the other core), so only calls
+that take longer gain: timed inside the dense model at B = 32, N = 256 (ms per step, split against
+serial), the link's backward 2.7 against 3.1, its forward 1.6-1.8 against 1.8-2.3, but the
+erase-and-write (`[32, 256, 64]`) 0.52-0.57 against 0.24-0.29 forward and 0.61-0.63 against 0.44
+backward; in the sparse model the directional mix (`[32, 256, 8]`) 0.53 against 0.38 and 0.83
+against 0.54, where at N = 1024 (`[32, 1024, 8]`) splitting gains (1.37 against 1.49, 2.11 against
+2.60), as it does for the erase-and-write of `[32, 1024, 64]` (0.93 against 1.04, 1.50 against
+1.65); the content weighting's backward (`[32, 4, 1024]`) 0.96 against 0.73."""
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
+_NUMBA_OPENMP: bool | None = None  # whether Numba's threading layer is OpenMP (None: not started yet)
+_NUMBA_STARTED = False  # whether Numba's threads have run in this process
+_NUMBA_FORKED = False  # whether this process was forked from one whose Numba threads had run
 
 
-def _reset_pool() -> None:
-    global _POOL, _POOL_SIZE
+def _after_fork_in_child() -> None:
+    """A forked child has none of its parent's threads: a fresh pool, and no Numba threads if the
+    parent's had started (GNU OpenMP would hang or abort)."""
+    global _POOL, _POOL_SIZE, _NUMBA_FORKED
     _POOL, _POOL_SIZE = None, 0
+    _NUMBA_FORKED = _NUMBA_FORKED or _NUMBA_STARTED
 
 
-if hasattr(os, "register_at_fork"):  # a forked child must not use the parent's (absent) threads
-    os.register_at_fork(after_in_child=_reset_pool)
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+def _threading() -> str:
+    """`KERNEL_THREADS` resolved: `"numba"`, `"pool"` or `"serial"`."""
+    global _NUMBA_OPENMP, _NUMBA_STARTED
+    mode = KERNEL_THREADS
+    if mode not in ("auto", "numba", "pool", "serial"):
+        raise ValueError(f"dnc.link.KERNEL_THREADS must be 'auto', 'numba', 'pool' or 'serial', got {mode!r}")
+    if mode in ("auto", "numba") and _NUMBA_FORKED:
+        return "pool"
+    if mode == "auto":
+        if _NUMBA_OPENMP is None:
+            _NUMBA_STARTED = True
+            _NUMBA_OPENMP = _kernels.threading_layer() == "omp"
+        return "numba" if _NUMBA_OPENMP else "pool"
+    return mode
 
 
 _INT32_INDEX = torch.__version__ >= (2, 8)
@@ -225,20 +261,19 @@ def _use_kernels(t: torch.Tensor) -> bool:
 
 
 def _run(name: str, *args) -> None:
-    """Run kernel `name` on `args` (numpy arrays with the batch first, and scalars).
-
-    With `torch.get_num_threads() > 1` and a first array of at least `SPLIT_MIN_ELEMENTS[name]`
-    elements (kernels not named there never split), the batch is split into that many contiguous
-    parts that run at once (the kernels release the GIL): the first on the calling thread, the
-    others on a pool's threads. (Handing every part to the pool and waiting cost about 0.15 ms
-    per call more: a 0.1 ms erase-and-write took 0.27 ms.)
-    """
-    global _POOL, _POOL_SIZE
+    """Run kernel `name` on `args` (numpy arrays with the batch first, and scalars), on as many
+    threads as `torch.get_num_threads()` and the batch allow, as `KERNEL_THREADS` says."""
+    global _POOL, _POOL_SIZE, _NUMBA_STARTED
     kernel = _kernels.KERNELS[name]
     big = args[0]
     threads = min(torch.get_num_threads(), big.shape[0])
+    mode = _threading() if threads > 1 else "serial"
+    if mode == "numba" and name in _kernels.PARALLEL_KERNELS:
+        _NUMBA_STARTED = True
+        _kernels.run_parallel(name, threads, *args)
+        return
     split_from = SPLIT_MIN_ELEMENTS.get(name)
-    if threads < 2 or split_from is None or big.size < split_from:
+    if mode != "pool" or split_from is None or big.size < split_from:
         kernel(*args)
         return
     if _POOL is None or _POOL_SIZE != threads - 1:
@@ -250,7 +285,7 @@ def _run(name: str, *args) -> None:
              for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
     futures = [_POOL.submit(kernel, *part) for part in parts[1:]]
     try:
-        kernel(*parts[0])
+        kernel(*parts[0])  # the calling thread takes a part: handing every part to the pool cost 0.15 ms more
     finally:
         for f in futures:
             f.result()

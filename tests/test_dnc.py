@@ -4,12 +4,20 @@ Small odd sizes (X=3, Y=2, H=11, N=7, W=5, R=3) so that a transposed index canno
 where values are compared exactly or numerically differentiated.
 """
 
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from dnc import DNC, DNCState
 from dnc import link as Lk
+
+ROOT = Path(__file__).resolve().parents[1]
 
 X, Y, H, N, W, R = 3, 2, 11, 7, 5, 3
 
@@ -445,9 +453,11 @@ def test_in_place_steps_refuse_autograd():
         model.step(inputs(1, 2)[0], None, in_place=True)
 
 
+@pytest.mark.parametrize("mode", ["pool", "numba"])
 @pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])
-def test_kernels_split_across_threads_give_exactly_the_serial_values(kw, monkeypatch):
-    """Every kernel split across two threads (each sample's arithmetic is the same, whichever
+def test_kernels_on_two_threads_give_exactly_the_serial_values(kw, mode, monkeypatch):
+    """Every kernel on two threads, split across the pool's Python threads or run by the
+    `parallel=True` builds on Numba's threads (each sample's arithmetic is the same, whichever
     thread runs it): the outputs and gradients equal the serial run's bit for bit."""
     model, x = make(**kw), inputs(5, 3)
 
@@ -458,17 +468,75 @@ def test_kernels_split_across_threads_give_exactly_the_serial_values(kw, monkeyp
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        monkeypatch.setattr(Lk, "SPLIT_MIN_ELEMENTS", {})
+        monkeypatch.setattr(Lk, "KERNEL_THREADS", "serial")
         serial = run()
-        monkeypatch.setattr(Lk, "SPLIT_MIN_ELEMENTS", dict.fromkeys(Lk._kernels.KERNELS, 0))
-        monkeypatch.setattr(Lk, "_POOL", None)
-        monkeypatch.setattr(Lk, "_POOL_SIZE", 0)
-        split = run()
-        assert Lk._POOL is not None  # the pool did run parts
+        monkeypatch.setattr(Lk, "KERNEL_THREADS", mode)
+        ran = []
+        if mode == "pool":
+            monkeypatch.setattr(Lk, "SPLIT_MIN_ELEMENTS", dict.fromkeys(Lk._kernels.KERNELS, 0))
+            monkeypatch.setattr(Lk, "_POOL", None)
+            monkeypatch.setattr(Lk, "_POOL_SIZE", 0)
+        else:
+            parallel = Lk._kernels.run_parallel
+            monkeypatch.setattr(Lk._kernels, "run_parallel", lambda name, *a: (ran.append(name), parallel(name, *a)))
+        threaded = run()
     finally:
         torch.set_num_threads(threads)
-    for a, b in zip(split, serial, strict=True):
+    if mode == "pool":
+        assert Lk._POOL is not None  # the pool did run parts
+    else:  # every parallel build the model calls ran
+        link = ["sparse_mix_forward", "sparse_mix_backward"] if kw else ["link_forward", "link_backward"]
+        assert set(ran) == {"content_similarity", "erase_write_forward", "erase_write_backward", *link}
+    for a, b in zip(threaded, serial, strict=True):
         assert torch.equal(a, b)
+
+
+def test_bad_kernel_threads_setting_is_refused(monkeypatch):
+    monkeypatch.setattr(Lk, "KERNEL_THREADS", "openmp")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with pytest.raises(ValueError, match="KERNEL_THREADS.*'openmp'"):
+            make()(inputs(2, 3))
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_a_child_forked_after_numba_threads_ran_uses_the_pool():
+    """GNU OpenMP does not survive a fork: a child forked after the parent's Numba threads ran
+    must not start them again (Numba terminates it: "fork() called from a process already using
+    GNU OpenMP"). It uses the pool and gets the parent's values. (torch's own OpenMP threads do
+    not survive a fork either, so the child's torch runs on one thread; only the kernels are
+    told of two.)"""
+    if Lk._kernels.threading_layer() != "omp":
+        pytest.skip(f"Numba's threading layer here is {Lk._kernels.threading_layer()}, not OpenMP")
+    code = textwrap.dedent("""
+        import os, torch
+        from dnc import DNC, link as Lk
+        torch.set_num_threads(2)
+        torch.manual_seed(0)
+        model, x = DNC(3, 2, 8, 16, 4, 2), torch.randn(4, 3, 3)
+        def run():
+            y, _ = model(x)
+            return torch.autograd.grad(y.pow(2).sum(), list(model.parameters()))[0]
+        parent = run()
+        assert Lk._threading() == "numba" and Lk._NUMBA_STARTED
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:
+            torch.set_num_threads(1)
+            torch.get_num_threads = lambda: 2
+            ok = Lk._threading() == "pool" and torch.equal(run(), parent)
+            os.write(w, b"ok" if ok else b"bad")
+            os._exit(0)
+        _, status = os.waitpid(pid, 0)
+        print(os.read(r, 8).decode() if status == 0 else f"child status {status}")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, GOMP_SPINCOUNT="10000"), cwd=str(ROOT))
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "ok", (out.stdout, out.stderr[-2000:])
 
 
 @pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])

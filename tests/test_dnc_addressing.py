@@ -6,6 +6,7 @@ cannot pass. The loops are written from shared/dnc/EQUATIONS.md, independently o
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -259,10 +260,12 @@ def test_dense_link_in_place_overwrites_the_link_with_the_same_values(g, heads):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
 
 
-def test_dense_link_split_across_threads_matches_the_plain_equations(g, monkeypatch):
-    """From `SPLIT_MIN_ELEMENTS` on, the kernels split the batch across threads (the calling
-    thread takes the first part): the same values and gradients as the plain equations."""
+@pytest.mark.parametrize("mode", ["pool", "numba"])
+def test_dense_link_on_two_threads_matches_the_plain_equations(g, mode, monkeypatch):
+    """On two threads (the pool's from `SPLIT_MIN_ELEMENTS` on, the calling thread taking the first
+    part, or Numba's): the same values and gradients as the plain equations."""
     b, n = 3, 16
+    monkeypatch.setattr(Lk, "KERNEL_THREADS", mode)
     monkeypatch.setitem(Lk.SPLIT_MIN_ELEMENTS, "link_forward", b * n * n)
     monkeypatch.setitem(Lk.SPLIT_MIN_ELEMENTS, "link_backward", b * n * n)
     inputs = tuple(t.requires_grad_() for t in (random_link(g, n)[:1].expand(b, n, n).clone(), simplex(g, b, n),
@@ -280,6 +283,43 @@ def test_dense_link_split_across_threads_matches_the_plain_equations(g, monkeypa
     want_grads = torch.autograd.grad(sum((o * wt).sum() for o, wt in zip(want, weights, strict=True)), inputs)
     for a, c in zip((*got, *got_grads), (*want, *want_grads), strict=True):
         torch.testing.assert_close(a, c, rtol=0, atol=1e-12)
+
+
+def _kernel_arguments(name, rng, dtype):
+    """Random arguments of kernel `name` (`dnc._kernels`): inputs, then zeroed outputs (odd sizes,
+    four heads as the link kernels take them, a sparse row of three)."""
+    b, n, w, k = 5, 13, 7, 3
+    r = lambda *shape: rng.random(shape).astype(dtype)  # noqa: E731
+    out = lambda *shape: np.zeros(shape, dtype)  # noqa: E731
+    heads = (b, 4, n)
+    columns = np.stack([rng.permutation(n)[:k] for _ in range(b * n)]).reshape(b, n, k).astype(np.int32)
+    return {
+        "link_forward": [r(b, n, n), r(b, n) / n, r(b, n) / n, r(*heads), out(b, n, n), out(*heads), out(*heads)],
+        "link_backward": [r(b, n, n), r(b, n) / n, r(b, n) / n, r(*heads), r(b, n, n), True, r(*heads), r(*heads),
+                          out(b, n, n), out(b, n), out(b, n), out(*heads)],
+        "content_similarity": [out(b, 4, n), r(b, n, w) - 0.5, r(b, 4, w) - 0.5, out(b, n), out(b, 4)],
+        "erase_write_forward": [r(b, n, w), r(b, n) / n, r(b, w), r(b, w), out(b, n, w)],
+        "erase_write_backward": [r(b, n, w), r(b, n) / n, r(b, w), r(b, w), r(b, n, w), out(b, n, w), out(b, n),
+                                 out(b, w), out(b, w)],
+        "sparse_mix_forward": [r(b, n, k), columns, r(b, 3, n), r(b, 3), r(b, 3), out(b, 3, n)],
+        "sparse_mix_backward": [r(b, n, k), columns, r(b, 3, n), r(b, 3), r(b, 3), r(b, 3, n), out(b, n, k),
+                                out(b, 3, n), out(b, 3), out(b, 3)],
+    }[name]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("name", Lk._kernels.PARALLEL)
+def test_parallel_builds_give_the_serial_builds_bits(name, dtype):
+    """The `parallel=True` build of each kernel in `_kernels.PARALLEL`, on two of Numba's threads,
+    writes exactly what its serial build writes (so results do not depend on the thread count)."""
+    serial = _kernel_arguments(name, np.random.default_rng(3), dtype)
+    threaded = _kernel_arguments(name, np.random.default_rng(3), dtype)
+    Lk._kernels.KERNELS[name](*serial)
+    Lk._kernels.run_parallel(name, 2, *threaded)
+    outputs = [(a, c) for a, c in zip(serial, threaded, strict=True) if isinstance(a, np.ndarray)]
+    assert any(a.any() for a, _ in outputs)
+    for a, c in outputs:
+        assert np.array_equal(a, c)
 
 
 def test_link_rows_and_columns_sum_to_at_most_one_with_zero_diagonal(g):
