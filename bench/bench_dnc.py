@@ -11,6 +11,7 @@ outputs are checked against the `DNC`'s before anything is timed).
     python bench/bench_dnc.py --threads 1 --repeats 9
     python bench/bench_dnc.py --quick          # B = 32 only, 3 rounds
     python bench/bench_dnc.py --memory_only    # the saved-bytes counts only, no timing
+    python bench/bench_dnc.py --kernel_threads pool   # the kernels split on Python threads (the fallback)
     GOMP_SPINCOUNT=300000 python bench/bench_dnc.py   # libgomp's default spin (the benchmark sets 10000)
 
 Time: forward+backward passes over `--steps` timesteps, divided by the timesteps, after one
@@ -44,6 +45,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from dnc import DNC  # noqa: E402
+from dnc import link as Lk  # noqa: E402
 from dnc.perf import count_saved, tune_allocator  # noqa: E402
 
 EPS = 1e-6
@@ -100,7 +102,8 @@ def saved_bytes(run, model) -> int:
 
 
 def measure_group(configs, B, T, X, repeats, device, timed=True):
-    """Time `configs` (`(name, model, forward)`) at batch `B`, their passes interleaved.
+    """Time `configs` (`(name, model, forward)`, or `(name, model, forward, kernel_threads)` for a
+    pass with another `dnc.link.KERNEL_THREADS`) at batch `B`, their passes interleaved.
 
     After one warm-up pass each (which also compiles the kernels), every round times one
     forward+backward pass of each configuration, in an order that alternates from round to round,
@@ -111,25 +114,30 @@ def measure_group(configs, B, T, X, repeats, device, timed=True):
     """
     x = torch.randn(T, B, X, device=device, generator=None)
 
-    def one_pass(model, forward):
-        y = forward(model, x)
-        y.sum().backward()
+    def one_pass(model, forward, *kernel_threads):
+        default = Lk.KERNEL_THREADS
+        Lk.KERNEL_THREADS = kernel_threads[0] if kernel_threads else default
+        try:
+            y = forward(model, x)
+            y.sum().backward()
+        finally:
+            Lk.KERNEL_THREADS = default
         if device.type == "cuda":
             torch.cuda.synchronize()
         model.zero_grad(set_to_none=True)
 
-    times = {name: [] for name, _, _ in configs}
+    times = {config[0]: [] for config in configs}
     if timed:
-        for _, model, forward in configs:
-            one_pass(model, forward)
+        for _, *config in configs:
+            one_pass(*config)
         for round_ in range(repeats):
-            for name, model, forward in (configs if round_ % 2 == 0 else configs[::-1]):
+            for name, *config in (configs if round_ % 2 == 0 else configs[::-1]):
                 t0 = time.perf_counter()
-                one_pass(model, forward)
+                one_pass(*config)
                 times[name].append(time.perf_counter() - t0)
     rows = []
     first = times[configs[0][0]]
-    for name, model, forward in configs:
+    for name, model, forward, *_ in configs:
         if device.type == "cuda":
             torch.cuda.synchronize()
             torch.cuda.reset_peak_memory_stats()
@@ -164,11 +172,14 @@ def main(argv=None) -> int:
                     help="the spacing S of the configurations that keep the memory every S steps only")
     ap.add_argument("--gpu", action="store_true", help="run on CUDA (when available)")
     ap.add_argument("--no_tune_allocator", action="store_true", help="leave glibc malloc as it is")
+    ap.add_argument("--kernel_threads", choices=("auto", "numba", "pool", "serial"), default="auto",
+                    help="how the Numba kernels use the threads (dnc.link.KERNEL_THREADS)")
     ap.add_argument("--memory_only", action="store_true",
                     help="only count the saved bytes per timestep (no timing: the counts do not depend on load)")
     a = ap.parse_args(argv)
     timed = not a.memory_only
     torch.set_num_threads(a.threads)
+    Lk.KERNEL_THREADS = a.kernel_threads
     tuned = False if a.no_tune_allocator else tune_allocator()
     device = torch.device("cuda" if a.gpu and torch.cuda.is_available() else "cpu")
     repeats = 3 if a.quick else a.repeats
@@ -177,7 +188,8 @@ def main(argv=None) -> int:
           f"T={T}, X={X}, H={H}, W={W}, R={R}, malloc tuned: {tuned}, "
           + (f"{repeats} interleaved rounds" if timed else "saved bytes only, nothing timed"))
     print(f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} at start, "
-          f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT')}")
+          f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT')}, kernels' threads: {a.kernel_threads} -> "
+          f"{Lk.kernel_threading() if device.type == 'cpu' and Lk._kernels is not None else 'none'}")
 
     def build(N, **kw):
         torch.manual_seed(0)
@@ -194,6 +206,8 @@ def main(argv=None) -> int:
     rows = []
     batches = [32] if a.quick else [1, 32]
     S = a.memory_checkpoint
+    # the kernels on Numba's threads against the pool of Python threads, where both can run
+    against_pool = device.type == "cpu" and Lk._kernels is not None and Lk.kernel_threading() == "numba"
     for B in batches:  # each group's passes interleaved; the first of a group is its baseline
         rows += measure_group([
             ("N=256 reference (autograd)", build(256), reference_forward),
@@ -201,6 +215,9 @@ def main(argv=None) -> int:
             ("N=256 sparse K=8", build(256, sparse_k=8), dnc_forward),
             (f"N=256 dense, checkpoint {S}", build(256, memory_checkpoint=S), dnc_forward),
             (f"N=256 sparse K=8, checkpoint {S}", build(256, sparse_k=8, memory_checkpoint=S), dnc_forward),
+            *([("N=256 dense, pool threads", build(256), dnc_forward, "pool"),
+               ("N=256 sparse K=8, pool threads", build(256, sparse_k=8), dnc_forward, "pool")]
+              if against_pool and B > 1 else []),
         ], B, T, X, repeats, device, timed)
     for B in batches:
         rows += measure_group([("N=1024 dense (fused)", build(1024), dnc_forward),
@@ -247,6 +264,12 @@ def main(argv=None) -> int:
                                   (f"N=256  sparse vs dense, both checkpoint {S}", dense_c, sparse_c),
                                   ("N=1024 sparse vs dense", d4, s4)):
             print(f"  B={B:2d}: {label}: {faster(slow, fast)}{fast['mib'] / slow['mib']:.3f}x the memory")
+        if timed and against_pool and B > 1:
+            for kind in ("dense", "sparse K=8"):
+                numba_, pool = get(f"N=256 {kind}" + (" (fused)" if kind == "dense" else ""), B), \
+                    get(f"N=256 {kind}, pool threads", B)
+                print(f"  B={B:2d}: N=256  {kind}, Numba's threads vs the pool's: {faster(pool, numba_)}"
+                      f"paired {numba_['paired'] / pool['paired']:.3f}")
     dense32, d4, s4 = get("N=256 dense (fused)", 32), get("N=1024 dense (fused)", 32), get("N=1024 sparse K=8", 32)
     s256 = get("N=256 sparse K=8", 32)
     d256c, s256c = get(f"N=256 dense, checkpoint {S}", 32), get(f"N=256 sparse K=8, checkpoint {S}", 32)

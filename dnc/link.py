@@ -227,7 +227,7 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
-def _threading() -> str:
+def kernel_threading() -> str:
     """`KERNEL_THREADS` resolved: `"numba"`, `"pool"` or `"serial"`."""
     global _NUMBA_OPENMP, _NUMBA_STARTED
     mode = KERNEL_THREADS
@@ -267,7 +267,7 @@ def _run(name: str, *args) -> None:
     kernel = _kernels.KERNELS[name]
     big = args[0]
     threads = min(torch.get_num_threads(), big.shape[0])
-    mode = _threading() if threads > 1 else "serial"
+    mode = kernel_threading() if threads > 1 else "serial"
     if mode == "numba" and name in _kernels.PARALLEL_KERNELS:
         _NUMBA_STARTED = True
         _kernels.run_parallel(name, threads, *args)

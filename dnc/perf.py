@@ -9,13 +9,14 @@ keep freed blocks of up to 32 MiB for reuse. It changes the whole process's `mal
 opt-in: the benchmark and `python -m dnc.tasks` call it; library users may.
 
 `GOMP_SPINCOUNT`: torch's CPU builds run their parallel regions on GNU OpenMP, whose idle workers
-spin about 300,000 times before they sleep. The DNC's Numba kernels run on their own threads (the
-kernels' `omp` layer would load a second OpenMP runtime, not torch's), which the spinning workers
-then crowd off the 2 cores; with `GOMP_SPINCOUNT=10000` the workers sleep sooner. libgomp reads it
+spin about 300,000 times before they sleep. The DNC's big Numba kernels run on threads of their
+own (Numba's OpenMP layer, a second GNU OpenMP runtime, or a pool of Python threads; see
+`dnc.link.KERNEL_THREADS`), which the spinning workers then crowd off the 2 cores; with
+`GOMP_SPINCOUNT=10000` the workers of both runtimes sleep sooner. libgomp reads it
 once, when torch is imported, so it must be in the environment before: the benchmark sets it,
 `python -m dnc.tasks` restarts itself with it (`with_openmp_spincount`), and a user may export it
 (an explicit value, libgomp's default included, is always kept). Measured, B = 32, N = 256, dense,
-forward+backward: about 10% faster; it slowed a B = 16 LSTM of 512 units by about as much and
+forward+backward: about 10% faster with the pool; it slowed a B = 16 LSTM of 512 units by about as much and
 did not change the quick MDN-DNC (N = 64), so the stages leave it to the user (docs/dnc.md).
 
 `count_saved()` counts the bytes of the tensors autograd saves for backward while a graph is built

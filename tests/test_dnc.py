@@ -521,13 +521,13 @@ def test_a_child_forked_after_numba_threads_ran_uses_the_pool():
             y, _ = model(x)
             return torch.autograd.grad(y.pow(2).sum(), list(model.parameters()))[0]
         parent = run()
-        assert Lk._threading() == "numba" and Lk._NUMBA_STARTED
+        assert Lk.kernel_threading() == "numba" and Lk._NUMBA_STARTED
         r, w = os.pipe()
         pid = os.fork()
         if pid == 0:
             torch.set_num_threads(1)
             torch.get_num_threads = lambda: 2
-            ok = Lk._threading() == "pool" and torch.equal(run(), parent)
+            ok = Lk.kernel_threading() == "pool" and torch.equal(run(), parent)
             os.write(w, b"ok" if ok else b"bad")
             os._exit(0)
         _, status = os.waitpid(pid, 0)
