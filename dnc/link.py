@@ -187,9 +187,9 @@ KERNEL_THREADS = "auto"
 * `"auto"` (the default): `"numba"` where Numba's threading layer is OpenMP, else `"pool"`.
 
 Every choice gives the same bits (tested). Measured in the model at B = 32, N = 256 (docs/dnc.md,
-"Settings that matter on this machine"): Numba's OpenMP threads made the dense step about 5%
-faster than the pool and the sparse step about 11%, where the pool's hand-off wakes a sleeping
-thread at every call; Numba's `workqueue` layer was slower than both. A child forked after
+"Settings that matter on this machine"), Numba's OpenMP threads took the dense step's time to
+0.88-0.97 of the pool's and the sparse step's to 0.73-0.89 (paired, in one process): the pool's
+hand-off wakes a sleeping thread at every call. Numba's `workqueue` layer was slower than both. A child forked after
 Numba's OpenMP threads started uses the pool: GNU OpenMP does not survive a fork."""
 
 SPLIT_MIN_ELEMENTS = {
