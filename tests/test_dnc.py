@@ -257,6 +257,26 @@ def test_step_gives_exactly_the_sequence_output(kw):
         assert torch.equal(a, b)
 
 
+
+def test_steps_without_autograd_see_every_change_of_the_controller_weights():
+    """Without autograd the controller's joined `[W_ih, W_hh]` is kept between calls (rollouts
+    step one timestep per call); an optimizer step or a loaded state must still be seen."""
+    model, fresh = make(), make(seed=5)
+    x = inputs(3, 2)
+    with torch.no_grad():
+        model(x)
+    model(x)[0].sum().backward()
+    torch.optim.SGD(model.parameters(), lr=0.5).step()  # in place, as training does
+    reference = make(seed=9)
+    reference.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert torch.equal(model(x)[0], reference(x)[0])
+        model.load_state_dict(fresh.state_dict())
+        assert torch.equal(model(x)[0], fresh(x)[0])
+        model.controller.bias_hh.add_(1.0)
+        fresh.controller.bias_hh.add_(1.0)
+        assert torch.equal(model.step(x[0])[0], fresh.step(x[0])[0])
+
 @pytest.mark.parametrize("kw", all_variants())
 def test_chunked_tbptt_equals_whole_sequence_forward(kw):
     model = make(**kw)
