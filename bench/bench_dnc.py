@@ -165,9 +165,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=2, help="torch (and Numba) threads")
     ap.add_argument("--steps", type=int, default=16, help="timesteps per pass")
-    ap.add_argument("--repeats", type=int, default=5,
-                    help="timed passes of each configuration (interleaved); the best and the median are reported")
-    ap.add_argument("--quick", action="store_true", help="B = 32 only, 3 repeats")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="timed passes of each configuration (interleaved; default 5, 3 with --quick); the "
+                         "best and the median are reported")
+    ap.add_argument("--quick", action="store_true", help="B = 32 only, 3 repeats unless --repeats says otherwise")
     ap.add_argument("--memory_checkpoint", type=int, default=8,
                     help="the spacing S of the configurations that keep the memory every S steps only")
     ap.add_argument("--gpu", action="store_true", help="run on CUDA (when available)")
@@ -182,7 +183,9 @@ def main(argv=None) -> int:
     Lk.KERNEL_THREADS = a.kernel_threads
     tuned = False if a.no_tune_allocator else tune_allocator()
     device = torch.device("cuda" if a.gpu and torch.cuda.is_available() else "cpu")
-    repeats = 3 if a.quick else a.repeats
+    repeats = a.repeats if a.repeats is not None else 3 if a.quick else 5
+    if repeats < 1:
+        ap.error(f"--repeats must be at least 1, got {repeats}")
     T, X, Y, H, W, R = a.steps, 32, 32, 256, 64, 4
     print(f"DNC benchmark: {device}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
           f"T={T}, X={X}, H={H}, W={W}, R={R}, malloc tuned: {tuned}, "
