@@ -161,6 +161,11 @@ def _lstm_gates(gates, c):
     return _lstm_cell(_squashed_gates(gates.contiguous()), c)[:2]
 
 
+def _joined_weights(weight_ih, weight_hh, bias_ih, bias_hh):
+    """`([W_ih, W_hh] [4H, X + R W + H], b_ih + b_hh [4H, 1])` (`DNC._controller_weights`)."""
+    return torch.cat([weight_ih, weight_hh], dim=1), (bias_ih + bias_hh).unsqueeze(1)
+
+
 class LSTMGates(torch.autograd.Function):
     """`(gates [B, 4H], c_{t-1} [B, H]) -> (h_t, c_t)`: an LSTM cell's squashing and products in one
     Function. The same values as `nn.LSTMCell`'s; it saves the squashed gates and the two cells
@@ -470,14 +475,14 @@ class DNC(nn.Module):
         cell = self.controller
         params = (cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
         if torch.is_grad_enabled():
-            return torch.cat(params[:2], dim=1), (params[2] + params[3]).unsqueeze(1)
+            return _joined_weights(*params)
         # without autograd (rollouts step one timestep per call), kept until a parameter changes
         key = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in params)
         cached = self.__dict__.get("_controller_cache")
         if cached is None or cached[0] != key:
-            cached = key, torch.cat(params[:2], dim=1), (params[2] + params[3]).unsqueeze(1)
+            cached = key, _joined_weights(*params)
             self.__dict__["_controller_cache"] = cached
-        return cached[1:]
+        return cached[1]
 
     def _step(self, x: torch.Tensor, s: DNCState, in_place: bool = False,
               tape: MemoryTape | None = None, t: int = 0,
