@@ -141,8 +141,11 @@ def lstm_gates(gates: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torc
 def _squashed_gates(gates):
     """`[i, f, g, o]` as one `[B, 4H]` tensor from the pre-activations `[B, 4H]` (sigmoids, `g` a
     tanh): one sigmoid over all four quarters, then `g`'s quarter overwritten by its tanh, where
-    four operations on `[B, H]` views cost more in dispatch than the wasted quarter's arithmetic."""
+    four operations on `[B, H]` views cost more in dispatch than the wasted quarter's arithmetic.
+    `gates` may be a transposed view (the controller's product is `[4H, B]`); the result is
+    contiguous."""
     H = gates.shape[1] // 4
+    gates = gates.contiguous()
     squashed = torch.sigmoid(gates)
     squashed[:, 2 * H:3 * H] = torch.tanh(gates[:, 2 * H:3 * H])
     return squashed
@@ -158,7 +161,7 @@ def _lstm_cell(squashed, c):
 
 def _lstm_gates(gates, c):
     """`(h_t, c_t)` from the gates' pre-activations `[B, 4H]` and `c_{t-1} [B, H]`."""
-    return _lstm_cell(_squashed_gates(gates.contiguous()), c)[:2]
+    return _lstm_cell(_squashed_gates(gates), c)[:2]
 
 
 def _joined_weights(weight_ih, weight_hh, bias_ih, bias_hh):
@@ -176,7 +179,7 @@ class LSTMGates(torch.autograd.Function):
     @staticmethod
     def forward(ctx, gates, c_prev):
         ctx.set_materialize_grads(False)
-        squashed = _squashed_gates(gates.contiguous())
+        squashed = _squashed_gates(gates)
         h, c, _ = _lstm_cell(squashed, c_prev)
         ctx.save_for_backward(squashed, c_prev, c)
         return h, c
