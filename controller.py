@@ -33,21 +33,23 @@ from tqdm import tqdm
 from envs import game_spec
 from worldmodels import dream_check, seeding
 from worldmodels.agent import EpisodeJob, play_episode, run_episode
-from worldmodels.artefacts import load_npz, read_json, save_npz
+from worldmodels.artefacts import load_npz, save_npz
 from worldmodels.cmaes import CMAES
 from worldmodels.curriculum import Curriculum
 from worldmodels.devices import set_threads
 from worldmodels.dream import dream_returns, first_latents
 from worldmodels.errors import UserError, report_errors
 from worldmodels.executors import Stragglers, make_executor
-from worldmodels.layout import prepare_stage, stage_dir
+from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status
 from worldmodels.logs import CSVLog
 from worldmodels.mdnrnn import MODEL_FILE, load_model
 from worldmodels.media import write_gif
 from worldmodels.plots import plot_log
 from worldmodels.policy import ControllerShape, controller_shape
+from worldmodels.records import Inputs, Status
+from worldmodels.rollouts import rollout_ids, rollout_path
 from worldmodels.settings import ControllerSettings, resolve
-from worldmodels.team_stages import train_pair
+from worldmodels.team_stages import train_pair, write_pair_sidecars
 from worldmodels.vae import VISION_FILE, load_vision, tensor_to_frames
 
 STAGE = "controller"
@@ -147,12 +149,57 @@ def write_samples(settings, folder, vae, model, shape, mean, starts, generation)
     write_gif(folder / "samples" / f"real_{generation:05d}.gif", result.frames, fps=30, scale=4)
 
 
+def inputs(settings: ControllerSettings) -> dict[str, Inputs]:
+    """What the controller is trained on: the Vision and the Model, and in the dream the latents its
+    dreams start from (`worldmodels.records`)."""
+    vision, model = stage_dir(settings, "vision"), stage_dir(settings, "model")
+    groups = {VISION_FILE: Inputs(vision, (VISION_FILE,)), MODEL_FILE: Inputs(model, (MODEL_FILE,))}
+    if settings.in_dream:
+        rollouts = stage_dir(settings, "random_rollouts")
+        groups["the latents"] = Inputs(vision, tuple(f"latents/{rollout_path('', i).name}"
+                                                     for i in rollout_ids(rollouts)))
+    return groups
+
+
+def sidecars(settings: ControllerSettings) -> list[str]:
+    """The reward curve and the GIFs of the final mean (in the dream and the real game; Pommerman's
+    pair against SimpleAgents), named after the generation `controller.npz` records."""
+    path = stage_dir(settings, STAGE) / CONTROLLER_FILE
+    generation = load_npz(path)["settings"].get("generation") if path.exists() else None
+    if generation is None:
+        return ["rewards.png"]
+    gifs = ["real"] + (["dream"] if settings.in_dream else [])
+    return ["rewards.png"] + [f"samples/{kind}_{generation:05d}.gif" for kind in gifs]
+
+
+def status(settings: ControllerSettings) -> Status:
+    """Whether the controller is trained for these settings on this Vision and Model."""
+    return stage_status(settings, STAGE, inputs(settings), [CONTROLLER_FILE], sidecars(settings), "this controller")
+
+
 def is_complete(settings: ControllerSettings) -> bool:
+    return status(settings).complete
+
+
+def write_sidecars(settings: ControllerSettings) -> None:
+    """The missing reward curve and GIFs, from `controller.npz` and its log."""
     folder = stage_dir(settings, STAGE)
-    if not (folder / CONTROLLER_FILE).exists() or not (folder / "settings.json").exists():
-        return False
-    recorded = read_json(folder / "settings.json")
-    return recorded.get("generations") == settings.generations and recorded.get("seed") == settings.seed
+    if settings.game == "PommeTeamCompetition":
+        return write_pair_sidecars(settings, folder)
+    if not (folder / "rewards.png").exists():
+        ys = ["best", "mean"] + (["eval_mean"] if settings.eval_interval else [])
+        plot_log(folder / "log.csv", "generation", ys, folder / "rewards.png",
+                 title=f"Controller ({settings.game}, {'dream' if settings.in_dream else 'real'})")
+    if all((folder / name).exists() for name in sidecars(settings)):
+        return
+    data = load_npz(folder / CONTROLLER_FILE)
+    vae, vision_settings = load_vision(stage_dir(settings, "vision") / VISION_FILE)
+    model, model_settings = load_model(stage_dir(settings, "model") / MODEL_FILE)
+    shape = controller_shape(settings.game, settings.weights_type, settings.controller_inputs,
+                             model_settings["z_dim"], model_settings["hidden_dim"], game_spec(settings.game).action_dim)
+    starts = first_latents(settings, model_settings["z_dim"]) if settings.in_dream else None
+    write_samples(settings, folder, vae, model, shape, data["mean"].astype(np.float64), starts,
+                  data["settings"]["generation"])
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -177,7 +224,7 @@ def main(argv: list[str] | None = None) -> Path:
     shape: ControllerShape = controller_shape(settings.game, settings.weights_type, settings.controller_inputs,
                                               model_settings["z_dim"], model_settings["hidden_dim"],
                                               game_spec(settings.game).action_dim)
-    folder = prepare_stage(settings, STAGE)
+    folder = prepare_stage(settings, STAGE, inputs(settings))
     starts = first_latents(settings, model_settings["z_dim"]) if settings.in_dream else None
 
     if settings.in_dream and settings.dream_check and not (folder / dream_check.CSV).exists():
@@ -185,7 +232,7 @@ def main(argv: list[str] | None = None) -> Path:
         dream_check.write_csv(folder / dream_check.CSV, dream_check.run(settings, model, starts))
 
     # 2. CMA-ES from x0 ~ N(0, I) (thesis 3.1.4), or the latest snapshot.
-    snapshot = Path(settings.resume_from) if settings.resume_from else latest_snapshot(folder)
+    snapshot = Path(settings.resume_from) if settings.resume_from else latest_snapshot(folder)  # only read
     if snapshot is not None:
         es, curriculum, history = load_state(snapshot, shape.parameters)
         print(f"resuming from {snapshot} after generation {es.generation}")
@@ -200,7 +247,7 @@ def main(argv: list[str] | None = None) -> Path:
     target = settings.target_cumulative_reward
     stragglers = None if settings.straggler_timeout == 0 else Stragglers(settings.straggler_timeout or None)
     with make_executor(settings.cores, cluster=settings.cluster, stragglers=stragglers) as executor, \
-            CSVLog(folder / "log.csv", COLUMNS) as log, \
+            CSVLog(folder / "log.csv", COLUMNS, resume_after=("generation", es.generation)) as log, \
             tqdm(total=settings.generations, initial=es.generation, unit="generation", desc=STAGE,
                  dynamic_ncols=True) as bar:
         while not es.stop(max_generations=settings.generations) and not (
@@ -232,13 +279,12 @@ def main(argv: list[str] | None = None) -> Path:
                 save_state(folder, es, curriculum, history, settings)
     save_state(folder, es, curriculum, history, settings)
 
-    # 4. The controller, its reward curve and GIFs of it.
+    # 4. The controller, the record of what is complete, its reward curve and GIFs of it.
+    (folder / "rewards.png").unlink(missing_ok=True)  # of an earlier run's log, if any
     save_npz(folder / CONTROLLER_FILE, {"mean": es.mean.astype(np.float32), "best": es.best_x.astype(np.float32)},
-             dataclasses.asdict(settings) | {"parameters": shape.parameters})
-    ys = ["best", "mean"] + (["eval_mean"] if settings.eval_interval else [])
-    plot_log(folder / "log.csv", "generation", ys, folder / "rewards.png",
-             title=f"Controller ({settings.game}, {'dream' if settings.in_dream else 'real'})")
-    write_samples(settings, folder, vae, model, shape, es.mean, starts, es.generation)
+             dataclasses.asdict(settings) | {"parameters": shape.parameters, "generation": es.generation})
+    finish_stage(folder, [CONTROLLER_FILE])
+    write_sidecars(settings)
     best = max(h["best"] for h in history) if history else math.nan
     print(f"controller after {es.generation} generations in {folder / CONTROLLER_FILE} (best mean reward {best:.1f})")
     return folder

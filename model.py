@@ -33,18 +33,19 @@ from envs import game_spec
 from envs.pommerman.constants import NUM_ACTIONS
 from envs.pommerman.frame import FRAME_SIZE
 from worldmodels import seeding
-from worldmodels.artefacts import save_npz, trained_epochs
-from worldmodels.checkpoints import load_snapshot, module_arrays, save_snapshot
+from worldmodels.artefacts import save_npz
+from worldmodels.checkpoints import module_arrays, resume_training, save_snapshot
 from worldmodels.data import Episode, episode_batch, load_episode, load_frame_episode
 from worldmodels.devices import set_threads, torch_device
 from worldmodels.dream import dream, scripted_actions
 from worldmodels.errors import UserError, report_errors
 from worldmodels.executors import make_executor
-from worldmodels.layout import prepare_stage, recorded_settings_agree, stage_dir, upstream_settings
+from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, upstream_settings
 from worldmodels.logs import CSVLog, read_log
-from worldmodels.mdnrnn import MODEL_FILE, build_model, model_loss
+from worldmodels.mdnrnn import MODEL_FILE, build_model, load_model, model_loss
 from worldmodels.media import collage, upscale, write_gif, write_png
 from worldmodels.plots import plot_log
+from worldmodels.records import Inputs, Status
 from worldmodels.rollouts import load_frames, rollout_ids, rollout_path
 from worldmodels.sampler import draw, sample_mixture
 from worldmodels.settings import ModelSettings, resolve, to_dict
@@ -245,9 +246,66 @@ def dream_gif(model, vae, episode: Episode, settings: ModelSettings, path: Path,
     return length
 
 
+def inputs(settings: ModelSettings) -> dict[str, Inputs]:
+    """What the Model is made from: the rollouts (their actions and done flags, or their raw frames),
+    and the latents and Vision of stage 2 (`worldmodels.records`)."""
+    rollouts = stage_dir(settings, "random_rollouts")
+    names = tuple(rollout_path("", i).name for i in rollout_ids(rollouts))
+    groups = {"the rollouts": Inputs(rollouts, names)}
+    if settings.model_input == "latents":
+        vision = stage_dir(settings, "vision")
+        groups |= {"the latents": Inputs(vision, tuple(f"latents/{name}" for name in names)),
+                   VISION_FILE: Inputs(vision, (VISION_FILE,))}
+    return groups
+
+
+def sidecars(settings: ModelSettings) -> list[str]:
+    """The loss curves and, for a latent Model, the dream under scripted actions."""
+    return ["loss.png"] + (["samples/dream.gif"] if settings.model_input == "latents" else [])
+
+
+def status(settings: ModelSettings) -> Status:
+    """Whether the Model is trained for these settings on these inputs (`worldmodels.records`)."""
+    try:
+        settings.z_dim = model_dims(settings)[0]  # as main() fills it in, from the Vision
+    except UserError as error:
+        return Status(False, str(error))
+    return stage_status(settings, STAGE, inputs(settings), [MODEL_FILE], sidecars(settings), "this Model")
+
+
 def is_complete(settings: ModelSettings) -> bool:
-    return (recorded_settings_agree(settings, STAGE, ignore=("z_dim",))  # z_dim: filled in from the Vision
-            and trained_epochs(stage_dir(settings, STAGE) / MODEL_FILE) >= settings.epoch)
+    return status(settings).complete
+
+
+def sample_episode(settings: ModelSettings) -> Episode:
+    """The rollout the samples and the dream GIF show: the first held-out one (`split`), else the first."""
+    rollouts = stage_dir(settings, "random_rollouts")
+    ids = rollout_ids(rollouts)
+    order = split(list(range(len(ids))), settings.validation_fraction, settings.seed)
+    i = ids[(order[1] or order[0])[0]]
+    if settings.model_input == "frames":
+        return load_frame_episode((i, str(rollout_path(rollouts, i))))
+    latents = stage_dir(settings, "vision") / "latents"
+    return load_episode((i, str(rollout_path(rollouts, i)), str(rollout_path(latents, i)), settings.z_dim,
+                         game_spec(settings.game).action_dim))
+
+
+def write_sidecars(settings: ModelSettings) -> int | None:
+    """The missing loss curves and dream GIF, from `model.npz` (and the Vision); returns the dream's
+    length when it was written."""
+    settings.z_dim = model_dims(settings)[0]
+    folder = stage_dir(settings, STAGE)
+    name = "mse" if settings.model_output == "mse" else "nll"
+    frames = settings.model_input == "frames"
+    if not (folder / "loss.png").exists():
+        plot_log(folder / "log.csv", "epoch", [name, f"val_{name}", *(["val_parts_accuracy"] if frames else [])],
+                 folder / "loss.png", title=(f"{settings.model_type.upper()} on raw frames, MSE ({settings.game})"
+                                             if frames else f"MDN-{settings.model_type.upper()} ({settings.game})"))
+    if frames or (folder / "samples" / "dream.gif").exists():
+        return None
+    model, _ = load_model(folder / MODEL_FILE)
+    vae, _ = load_vision(stage_dir(settings, "vision") / VISION_FILE)
+    return dream_gif(model, vae, sample_episode(settings), settings, folder / "samples" / "dream.gif")
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -257,7 +315,7 @@ def main(argv: list[str] | None = None) -> Path:
     device = torch_device(settings.gpu)
     set_threads(settings.cores)
     episodes = load_episodes(settings)
-    folder = prepare_stage(settings, STAGE)
+    folder = prepare_stage(settings, STAGE, inputs(settings))
     train_set, validation = split(episodes, settings.validation_fraction, settings.seed)
     described = to_dict(settings) | {"action_dim": action_dim}
 
@@ -266,11 +324,7 @@ def main(argv: list[str] | None = None) -> Path:
     model = build_model(described).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
     generator = torch.Generator().manual_seed(settings.seed)  # kept in snapshots for later stochastic parts
-    snapshot = Path(settings.resume_from) if settings.resume_from else folder / "snapshot.npz"
-    progress = {"epoch": 0}
-    if snapshot.exists():
-        progress, _ = load_snapshot(snapshot, model, optimizer, generator)
-        print(f"resuming from {snapshot} after epoch {progress['epoch']}")
+    snapshot, progress = resume_training(settings, folder, model, optimizer, generator, {"epoch": 0})
 
     # 3. Train, epoch by epoch, logging the held-out NLL (or MSE).
     frames = settings.model_input == "frames"
@@ -282,7 +336,7 @@ def main(argv: list[str] | None = None) -> Path:
     columns = ["epoch", "loss", name, "done_loss", f"val_{name}", "val_done_accuracy",
                *(["val_parts_accuracy"] if frames else []), "steps_per_s"]
     total_steps = settings.epoch * sum(len(e.actions) for e in train_set)
-    with CSVLog(folder / "log.csv", columns) as log, \
+    with CSVLog(folder / "log.csv", columns, resume_after=("epoch", progress["epoch"])) as log, \
             tqdm(total=total_steps, initial=progress["epoch"] * total_steps // settings.epoch, unit="step",
                  unit_scale=True, desc=f"{STAGE} ({settings.model_type})", dynamic_ncols=True) as bar:
         for epoch in range(progress["epoch"], settings.epoch):
@@ -301,18 +355,18 @@ def main(argv: list[str] | None = None) -> Path:
                 model.to(device)
                 save_snapshot(snapshot, model, optimizer, generator, progress, described)
 
-    # 4. The Model, its curves and (latents) a dream under scripted actions.
+    # 4. The Model, the record of what is complete, its curves and (latents) a dream under scripted actions.
     model.cpu().eval()
+    for old in sidecars(settings):  # of the Model as it was before this run, if any
+        (folder / old).unlink(missing_ok=True)
     save_npz(folder / MODEL_FILE, module_arrays(model), described)
-    plot_log(folder / "log.csv", "epoch", [name, f"val_{name}", *(["val_parts_accuracy"] if frames else [])],
-             folder / "loss.png", title=(f"{settings.model_type.upper()} on raw frames, MSE ({settings.game})"
-                                         if frames else f"MDN-{settings.model_type.upper()} ({settings.game})"))
+    finish_stage(folder, [MODEL_FILE])
+    length = write_sidecars(settings)
     if frames:
         print(f"Model in {folder / MODEL_FILE}; held-out MSE {last_logged(folder, f'val_{name}')}, parts "
               f"predicted right {last_logged(folder, 'val_parts_accuracy')} (python -m worldmodels.dnc_vs_lstm "
               "compares the LSTM and DNC Models)")
         return folder
-    length = dream_gif(model, vae, sample, settings, folder / "samples" / "dream.gif")
     print(f"Model in {folder / MODEL_FILE}; a dream under scripted actions lasted {length - 1} steps "
           f"({folder / 'samples' / 'dream.gif'})")
     return folder

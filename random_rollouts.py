@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -27,13 +28,15 @@ from envs import game_spec
 from worldmodels.artefacts import write_json
 from worldmodels.errors import report_errors
 from worldmodels.executors import make_executor
-from worldmodels.layout import prepare_stage, recorded_settings_agree, stage_dir
+from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status
 from worldmodels.logs import CSVLog
 from worldmodels.media import write_gif
+from worldmodels.records import Status
 from worldmodels.rollouts import AGENTS_PER_GAME, RolloutJob, collect_game, collect_rollout, read_rollout, rollout_path
 from worldmodels.settings import RolloutSettings, identity, resolve
 
 STAGE = "random_rollouts"
+SUMMARY = "summary.json"
 
 
 @dataclass
@@ -72,25 +75,42 @@ def make_jobs(settings: RolloutSettings, folder) -> list[RolloutJob]:
             for rollout_id in range(settings.offset, settings.offset + settings.num_rollouts)]
 
 
+def outputs(settings: RolloutSettings) -> list[str]:
+    """The files of these rollouts (Pommerman: four per game) and the summary."""
+    per_game = 1 if game_spec(settings.game).pixels else AGENTS_PER_GAME
+    ids = range(per_game * settings.offset, per_game * (settings.offset + settings.num_rollouts))
+    return [rollout_path("", i).name for i in ids] + [SUMMARY]
+
+
+def sidecars(settings: RolloutSettings) -> list[str]:
+    """The GIFs of the first `--record` rollouts (thesis 5.1.1); Pommerman games are watched with
+    `python -m envs.pommerman play --gif` instead."""
+    if not game_spec(settings.game).pixels:
+        return []
+    ids = range(settings.offset, settings.offset + min(settings.record, settings.num_rollouts))
+    return [f"samples/rollout_{i:06d}.gif" for i in ids]
+
+
+def status(settings: RolloutSettings) -> Status:
+    """Whether every rollout of these settings is on disk as this stage wrote it (`worldmodels.records`)."""
+    settings = fill_game_defaults(settings)
+    return stage_status(settings, STAGE, {}, outputs(settings), sidecars(settings), "these rollouts")
+
+
 def is_complete(settings: RolloutSettings) -> bool:
-    """Whether every rollout of these settings is on disk (for `python -m worldmodels.run`)."""
+    return status(settings).complete
+
+
+def write_sidecars(settings: RolloutSettings) -> None:
+    """Write the missing GIFs of the first `--record` rollouts from their files."""
     settings = fill_game_defaults(settings)
     folder = stage_dir(settings, STAGE)
-    if not (recorded_settings_agree(settings, STAGE) and (folder / "summary.json").exists()):
-        return False
-    per_game = 1 if game_spec(settings.game).pixels else AGENTS_PER_GAME
-    return all(rollout_path(folder, i).exists()
-               for i in range(per_game * settings.offset, per_game * (settings.offset + settings.num_rollouts)))
-
-
-def record_gifs(settings: RolloutSettings, folder, jobs: list[RolloutJob]) -> None:
-    """Write the first `--record` rollouts as GIFs for a visual check (thesis 5.1.1)."""
     action_dim = game_spec(settings.game).action_dim
-    if not game_spec(settings.game).pixels:
-        return  # Pommerman games are watched with `python -m envs.pommerman play --gif`
-    for job in jobs[:settings.record]:
-        frames = read_rollout(job.path, settings.frame_resize, action_dim)["frames"]
-        write_gif(folder / "samples" / f"rollout_{job.rollout_id:06d}.gif", frames, fps=30, scale=4)
+    for name in sidecars(settings):
+        if not (folder / name).exists():
+            rollout = rollout_path(folder, int(Path(name).stem.split("_")[1]))
+            frames = read_rollout(rollout, settings.frame_resize, action_dim)["frames"]
+            write_gif(folder / name, frames, fps=30, scale=4)
 
 
 def main(argv: list[str] | None = None) -> Summary:
@@ -120,8 +140,7 @@ def main(argv: list[str] | None = None) -> Summary:
             bar.set_postfix(frames_per_s=f"{played_frames / (time.perf_counter() - start):.0f}")
     seconds = time.perf_counter() - start
 
-    # 3. Samples for inspection, and the summary.
-    record_gifs(settings, folder, jobs)
+    # 3. The summary, the record of what is complete, and samples for inspection.
     lengths = np.array([r.steps for r in results])
     summary = Summary(
         rollouts=len(results), collected=sum(r.status != "kept" for r in results),
@@ -130,7 +149,9 @@ def main(argv: list[str] | None = None) -> Summary:
         mean_reward=float(np.mean([r.total_reward for r in results])),
         disk_mb=sum(r.bytes for r in results) / 2**20, seconds=seconds,
         frames_per_second=played_frames / seconds if played_frames else 0.0)
-    write_json(folder / "summary.json", summary.__dict__)
+    write_json(folder / SUMMARY, summary.__dict__)
+    finish_stage(folder, outputs(settings), keep_recorded=True)
+    write_sidecars(settings)
     unit = "rollouts" if game_spec(settings.game).pixels else f"games ({AGENTS_PER_GAME} rollouts each)"
     print(f"{summary.rollouts} {unit} in {folder} ({summary.collected} collected, {summary.kept} kept): "
           f"{summary.frames:,} frames, length {summary.mean_length:.0f} ± {summary.std_length:.0f}, "

@@ -28,13 +28,14 @@ from tqdm import tqdm
 from envs import game_spec
 from worldmodels import seeding, tags
 from worldmodels.agent import EpisodeJob, run_episode
-from worldmodels.artefacts import Field, load_npz, read_json, save_npz
+from worldmodels.artefacts import Field, load_npz, save_npz
 from worldmodels.errors import UserError, report_errors
 from worldmodels.executors import make_executor
-from worldmodels.layout import prepare_stage, stage_dir, upstream_settings
+from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, upstream_settings
 from worldmodels.mdnrnn import MODEL_FILE
 from worldmodels.media import write_gif
 from worldmodels.policy import ControllerShape, controller_shape
+from worldmodels.records import Inputs, Status
 from worldmodels.settings import ControllerSettings, TestSettings, resolve
 from worldmodels.team_stages import is_team_folder, pair_win_rate, print_win_rates
 from worldmodels.vae import VISION_FILE
@@ -89,27 +90,61 @@ def print_table(folder: Path) -> None:
             print(f"{name:<16}{s['episodes']:>9}{s['mean']:>10.1f}{s['std']:>9.1f}{s['best']:>9.1f}{s['worst']:>9.1f}")
 
 
+def result_name(settings: TestSettings) -> str:
+    """The results' file, without `.npz`: the trained agent's or the random agent's."""
+    return "random_agent" if settings.random_agent else "results"
+
+
+def record_name(settings: TestSettings) -> str:
+    """Each agent's results have a record of their own (`worldmodels.records`)."""
+    return f"record-{result_name(settings)}.json"
+
+
+def inputs(settings: TestSettings) -> dict[str, Inputs]:
+    """What the agent is made of: the Vision, the Model and (not for the random agent) the controller."""
+    groups = {VISION_FILE: Inputs(stage_dir(settings, "vision"), (VISION_FILE,)),
+              MODEL_FILE: Inputs(stage_dir(settings, "model"), (MODEL_FILE,))}
+    if not settings.random_agent:
+        groups[CONTROLLER_FILE] = Inputs(stage_dir(settings, "controller"), (CONTROLLER_FILE,))
+    return groups
+
+
+def gif_names(settings: TestSettings) -> list[str]:
+    """The GIFs of the first `--record` episodes."""
+    pommerman = settings.game == "PommeTeamCompetition"
+    name = ("random_" if settings.random_agent else "") + ("pair" if pommerman else "agent")
+    return [f"samples/{name}_{i:04d}.gif" for i in range(min(settings.record, settings.rollouts))]
+
+
+def status(settings: TestSettings) -> Status:
+    """Whether this agent was tested for these settings with this Vision, Model and controller (its GIFs
+    are part of the run: a missing one runs the test again)."""
+    return stage_status(settings, STAGE, inputs(settings), [f"{result_name(settings)}.npz", *gif_names(settings)],
+                        what="this test", record=record_name(settings))
+
+
 def is_complete(settings: TestSettings) -> bool:
-    folder = stage_dir(settings, STAGE)
-    path = folder / ("random_agent.npz" if settings.random_agent else "results.npz")
-    if not path.exists() or not (folder / "settings.json").exists():
-        return False
-    return len(load_npz(path)["rewards"]) == settings.rollouts and read_json(folder / "settings.json")["seed"] == \
-        settings.seed
+    return status(settings).complete
 
 
 def main(argv: list[str] | None = None) -> dict:
     # 1. Settings, and the Vision, Model and Controller to test.
     settings = resolve(STAGE, argv, __doc__)
     if settings.game == "PommeTeamCompetition":  # the pair's win rate against SimpleAgents (thesis 4.3.1.5)
-        return pair_win_rate(settings, controller_settings(settings))
+        stats = pair_win_rate(settings, controller_settings(settings), inputs(settings), record_name(settings))
+        finish_stage(stage_dir(settings, STAGE), [f"{result_name(settings)}.npz", *gif_names(settings)],
+                     record_name(settings))
+        return stats
     vision_path = stage_dir(settings, "vision") / VISION_FILE
     model_path = stage_dir(settings, "model") / MODEL_FILE
     for path, stage in ((vision_path, "vision"), (model_path, "model")):
         if not path.exists():
             raise UserError(f"{path}: not found; run {stage}.py first")
+    controller_path = stage_dir(settings, "controller") / CONTROLLER_FILE
+    if not settings.random_agent and not controller_path.exists():
+        raise UserError(f"{controller_path}: no trained controller; run controller.py first (or test --random_agent)")
     shape = shape_of(settings, controller_settings(settings))
-    folder = prepare_stage(settings, STAGE)
+    folder = prepare_stage(settings, STAGE, inputs(settings), record_name(settings), resumable=False)
 
     # 2. Play --rollouts episodes in parallel, each with its own seed.
     seeds = [seeding.int_seed(settings.seed, seeding.TEST, 0, i) for i in range(settings.rollouts)]
@@ -129,9 +164,10 @@ def main(argv: list[str] | None = None) -> dict:
     rewards = np.array([results[i].reward for i in range(len(jobs))], np.float32)
     steps = np.array([results[i].steps for i in range(len(jobs))], np.int64)
     stats = summary(rewards)
-    save_npz(folder / ("random_agent.npz" if settings.random_agent else "results.npz"),
+    save_npz(folder / f"{result_name(settings)}.npz",
              {"rewards": rewards, "steps": steps, "seeds": np.array(seeds, np.int64),
               "summary": np.asarray(json.dumps(stats))}, dataclasses.asdict(settings))
+    finish_stage(folder, [f"{result_name(settings)}.npz", *gif_names(settings)], record_name(settings))
     print_table(folder)
     return stats
 

@@ -28,17 +28,18 @@ from tqdm import tqdm
 
 from envs import game_spec
 from worldmodels import seeding
-from worldmodels.artefacts import trained_epochs
-from worldmodels.checkpoints import load_snapshot, save_snapshot
+from worldmodels.artefacts import check_headers, trained_epochs
+from worldmodels.checkpoints import resume_training, save_snapshot
 from worldmodels.data import FrameStream
 from worldmodels.devices import autocast, bf16_supported, set_threads, torch_device
 from worldmodels.errors import UserError, report_errors
 from worldmodels.executors import make_executor
-from worldmodels.layout import prepare_stage, recorded_settings_agree, stage_dir, upstream_settings
-from worldmodels.logs import CSVLog
+from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, upstream_settings
+from worldmodels.logs import CSVLog, read_log
 from worldmodels.media import collage, upscale, write_png
 from worldmodels.plots import plot_log
-from worldmodels.rollouts import load_frames, rollout_ids, rollout_path
+from worldmodels.records import Inputs, Status
+from worldmodels.rollouts import load_frames, rollout_ids, rollout_path, rollout_schema, state_rollout_schema
 from worldmodels.settings import VisionSettings, identity, resolve, to_dict
 from worldmodels.vae import VISION_FILE, build_vision, encode_rollout, save_vision, vae_loss
 
@@ -63,7 +64,45 @@ def rollout_files(settings: VisionSettings) -> list[Path]:
     paths = [rollout_path(folder, i) for i in rollout_ids(folder)]
     if not paths:
         raise UserError(f"{folder}: no rollout files; run random_rollouts.py first")
+    schema = (rollout_schema(upstream["frame_resize"], game_spec(settings.game).action_dim) if pixels
+              else state_rollout_schema())
+    for path in paths:  # every file's keys, dtypes and shapes, before any training
+        check_headers(path, schema)
     return paths
+
+
+def inputs(settings: VisionSettings) -> dict[str, Inputs]:
+    """What the Vision is made from: the rollout files (`worldmodels.records`)."""
+    folder = stage_dir(settings, "random_rollouts")
+    return {"the rollouts": Inputs(folder, tuple(rollout_path("", i).name for i in rollout_ids(folder)))}
+
+
+def outputs(settings: VisionSettings) -> list[str]:
+    """The Vision and a latent file per rollout."""
+    return [VISION_FILE] + [f"latents/{name}" for name in inputs(settings)["the rollouts"].names]
+
+
+def sidecars(settings: VisionSettings) -> list[str]:
+    """The loss curve, once the log has a row."""
+    log = stage_dir(settings, STAGE) / "log.csv"
+    return ["loss.png"] if log.exists() and read_log(log) else []
+
+
+def status(settings: VisionSettings) -> Status:
+    """Whether the Vision is trained for these settings on these rollouts, and every rollout encoded."""
+    return stage_status(settings, STAGE, inputs(settings), outputs(settings), sidecars(settings), "this Vision")
+
+
+def is_complete(settings: VisionSettings) -> bool:
+    return status(settings).complete
+
+
+def write_sidecars(settings: VisionSettings) -> None:
+    """The loss curve from `log.csv`."""
+    folder = stage_dir(settings, STAGE)
+    if sidecars(settings):
+        plot_log(folder / "log.csv", "iteration", ["loss", "reconstruction", "kl"], folder / "loss.png",
+                 title=f"Vision {settings.vision_type} ({settings.game}, z = {settings.z_dim})")
 
 
 def sample_collage(vae, frames: np.ndarray, z: torch.Tensor, device) -> np.ndarray:
@@ -77,28 +116,14 @@ def sample_collage(vae, frames: np.ndarray, z: torch.Tensor, device) -> np.ndarr
     return upscale(collage([vae.frames_to_images(row) for row in rows]), 2)
 
 
-def is_complete(settings: VisionSettings) -> bool:
-    """Whether the Vision is trained and every rollout encoded (for `python -m worldmodels.run`)."""
-    folder = stage_dir(settings, STAGE)
-    if not recorded_settings_agree(settings, STAGE) or trained_epochs(folder / VISION_FILE) < settings.epoch:
-        return False
-    rollouts = stage_dir(settings, "random_rollouts")
-    return all((folder / "latents" / rollout_path(rollouts, i).name).exists() for i in rollout_ids(rollouts))
-
-
 def train(settings: VisionSettings, folder: Path, paths: list[Path], device: torch.device) -> None:
     """Train the Vision (thesis 3.1.2, 4.3.1.2), resuming from the snapshot if there is one."""
     torch.manual_seed(settings.seed)  # the initial weights
     vae = build_vision(to_dict(settings)).to(device).to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(vae.parameters(), lr=settings.learning_rate)
     generator = torch.Generator(device).manual_seed(seeding.int_seed(settings.seed, seeding.VISION, 2))
-    snapshot = Path(settings.resume_from) if settings.resume_from else folder / "snapshot.npz"
-    progress = {"epoch": 0, "chunk": 0, "batch": 0, "iteration": 0}
-    if snapshot.exists():
-        progress, _ = load_snapshot(snapshot, vae, optimizer, generator)
-        print(f"resuming from {snapshot} at epoch {progress['epoch'] + 1}, iteration {progress['iteration']}")
-    if progress["epoch"] >= settings.epoch and (folder / VISION_FILE).exists():
-        return  # trained already (a larger --epoch later continues from here)
+    fresh = {"epoch": 0, "chunk": 0, "batch": 0, "iteration": 0}
+    snapshot, progress = resume_training(settings, folder, vae, optimizer, generator, fresh)
 
     fixed = load_frames(str(paths[0]))
     fixed = fixed[np.linspace(0, len(fixed) - 1, SAMPLES).astype(int)]
@@ -110,8 +135,8 @@ def train(settings: VisionSettings, folder: Path, paths: list[Path], device: tor
         per_epoch = stream.batches_per_epoch(0)
         total = settings.epoch * per_epoch
         sums, frames_seen, start = np.zeros(3), 0, time.perf_counter()
-        with CSVLog(folder / "log.csv", ["iteration", "epoch", "loss", "reconstruction", "kl",
-                                         "frames_per_s"]) as log, \
+        with CSVLog(folder / "log.csv", ["iteration", "epoch", "loss", "reconstruction", "kl", "frames_per_s"],
+                    resume_after=("iteration", progress["iteration"])) as log, \
                 tqdm(total=total, initial=progress["iteration"], unit="batch", desc=STAGE, dynamic_ncols=True) as bar:
             for epoch in range(progress["epoch"], settings.epoch):
                 resume = epoch == progress["epoch"]
@@ -147,9 +172,6 @@ def train(settings: VisionSettings, folder: Path, paths: list[Path], device: tor
                 progress.update(epoch=epoch + 1, chunk=0, batch=0)
     save_vision(folder / VISION_FILE, vae.to(memory_format=torch.contiguous_format).cpu(), to_dict(settings))
     save_snapshot(snapshot, vae, optimizer, generator, progress, to_dict(settings))
-    if (folder / "log.csv").stat().st_size > 60:
-        plot_log(folder / "log.csv", "iteration", ["loss", "reconstruction", "kl"], folder / "loss.png",
-                 title=f"Vision {settings.vision_type} ({settings.game}, z = {settings.z_dim})")
 
 
 def encode_latents(settings: VisionSettings, folder: Path, paths: list[Path]) -> None:
@@ -170,7 +192,7 @@ def main(argv: list[str] | None = None) -> Path:
     # 1. Settings and the rollouts of stage 1.
     settings = resolve(STAGE, argv, __doc__)
     paths = rollout_files(settings)
-    folder = prepare_stage(settings, STAGE)
+    folder = prepare_stage(settings, STAGE, inputs(settings))
     device = torch_device(settings.gpu)
     set_threads(settings.cores)
 
@@ -179,6 +201,10 @@ def main(argv: list[str] | None = None) -> Path:
 
     # 3. Pre-compute mu and logvar of every frame for the Model (thesis 3.1.2).
     encode_latents(settings, folder, paths)
+
+    # 4. The record of what is complete, and the loss curve.
+    finish_stage(folder, outputs(settings))
+    write_sidecars(settings)
     return folder
 
 

@@ -46,3 +46,12 @@ def assert_same_arrays(a: dict, b: dict) -> None:
     for key in a:
         if key != "settings":
             assert np.array_equal(a[key], b[key]), key
+
+
+@pytest.fixture(autouse=True)
+def _release_stage_locks():
+    """A stage run in the test's process keeps its folder's lock until the process ends; tests run many."""
+    yield
+    from worldmodels.layout import release_locks
+
+    release_locks()

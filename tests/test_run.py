@@ -21,7 +21,7 @@ def test_run_goes_through_the_built_stages_and_skips_complete_ones(tmp_path, cap
     run.run("smoke/DoomTakeCover", flags)
     out = capsys.readouterr().out
     for stage in ("random_rollouts", "vision", "model", "controller", "test"):
-        assert f"[{stage}] complete for these settings; skipped" in out
+        assert f"[{stage}] complete for these settings and inputs; skipped" in out
     assert "random agent" in out and "trained agent" in out  # the final table
 
 
@@ -53,7 +53,7 @@ def test_the_no_vision_dnc_tag_runs_rollouts_both_models_and_the_dnc_vs_lstm_tes
     run.run(NO_VISION, flags)  # everything complete: skipped, and the saved table printed again
     out = capsys.readouterr().out
     for step in ("random_rollouts", "model", "model of smoke/no-vision/model-lstm"):
-        assert f"[{step}] complete for these settings; skipped" in out
+        assert f"[{step}] complete for these settings and inputs; skipped" in out
     assert "[dnc_vs_lstm] complete for these settings and inputs; skipped" in out
     assert out[out.index("Share of"):] == table.split("written:")[0]
 
@@ -83,7 +83,7 @@ def test_the_reconstruction_test_runs_after_the_visions_it_compares(tmp_path, mo
     capsys.readouterr()
     run.run("smoke/PommeTeamCompetition", flags)
     out = capsys.readouterr().out
-    assert "[vision of smoke/vision-ae/mdn-lstm] complete for these settings; skipped" in out
+    assert "[vision of smoke/vision-ae/mdn-lstm] complete for these settings and inputs; skipped" in out
     assert "[state_reconstruction] complete for these settings and inputs; skipped" in out
     assert "Table 5.3" in out and "ae (smoke-vision-ae-mdn-lstm)" in out  # the saved table
 

@@ -57,6 +57,8 @@ Schema = Mapping[str, Field]
 def _describe_os_error(path: Path, error: OSError) -> str:
     if error.errno == errno.ENOSPC:
         return f"{path}: disk full while writing; free space and rerun (completed files are kept)"
+    if error.errno == errno.EFBIG:
+        return f"{path}: larger than the file-size limit (ulimit -f); raise it and rerun (completed files are kept)"
     if error.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return f"{path}: cannot write ({error.strerror}); choose a writable --data_dir"
     return f"{path}: cannot write ({error.strerror or error})"
@@ -83,13 +85,27 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
 
 
 def remove_temporaries(folder: str | os.PathLike) -> int:
-    """Delete temporary files left in `folder` by an interrupted writer; return how many."""
+    """Delete temporary files left in `folder` by interrupted writers (not those of another process
+    still running, whose id the name carries); return how many."""
     count = 0
     for stale in Path(folder).glob(f".*{TEMPORARY_SUFFIX}"):
+        pid = stale.name[:-len(TEMPORARY_SUFFIX)].rsplit(".", 1)[-1]
+        if pid.isdigit() and int(pid) != os.getpid() and _alive(int(pid)):
+            continue
         with contextlib.suppress(FileNotFoundError):
             stale.unlink()
             count += 1
     return count
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
 
 
 def save_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], settings: Mapping) -> Path:
@@ -199,6 +215,41 @@ def check_schema(path: str | os.PathLike, data: Mapping[str, np.ndarray], schema
     return bound
 
 
+def check_headers(path: str | os.PathLike, schema: Schema) -> dict[str, int]:
+    """Check the keys, dtypes and shapes of the `.npz` at `path` against `schema` from the arrays'
+    headers alone (their data is not decompressed), so that every input file can be checked before
+    a stage starts its work; returns the bound symbols. A problem is a UserError naming the file."""
+    headers = array_headers(path, list(schema))
+    arrays: dict[str, np.ndarray] = {}
+    for key, (shape, dtype) in headers.items():
+        if dtype.hasobject:
+            raise UserError(f"{path}: key {key!r} holds Python objects (dtype {dtype}), which are never unpickled")
+        # A zero-strided stand-in of the right dtype and shape, for check_schema.
+        arrays[key] = np.lib.stride_tricks.as_strided(np.zeros(1, dtype), shape, (0,) * len(shape))
+    return check_schema(path, arrays, schema)
+
+
+def array_headers(path: str | os.PathLike, keys: list[str] | None = None) -> dict[str, tuple[tuple, np.dtype]]:
+    """(shape, dtype) of the arrays `keys` (default: all) of the `.npz` at `path`, read from their
+    headers without decompressing their data; a missing key or an unreadable file is a UserError."""
+    headers = {}
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = [name[:-4] for name in archive.namelist() if name.endswith(".npy")]
+            for key in names if keys is None else keys:
+                if key not in names:
+                    raise UserError(f"{path}: missing key {key!r} (expected {sorted(keys or names)})")
+                with archive.open(f"{key}.npy") as file:
+                    major, _ = np.lib.format.read_magic(file)
+                    read_header = (np.lib.format.read_array_header_1_0 if major == 1
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = read_header(file)
+                headers[key] = (shape, dtype)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as error:
+        raise UserError(f"{path}: corrupt or unreadable .npz ({error})") from error
+    return headers
+
+
 def _dim_matches(size: int, dim: Dim, bound: dict[str, int]) -> bool:
     if dim is None:
         return True
@@ -237,7 +288,7 @@ def read_json(path: str | os.PathLike):
         return json.loads(path.read_text())
     except FileNotFoundError as error:
         raise UserError(f"{path}: file not found") from error
-    except (OSError, json.JSONDecodeError) as error:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise UserError(f"{path}: unreadable JSON ({error})") from error
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -79,3 +80,21 @@ def load_snapshot(path, model: torch.nn.Module, optimizer: torch.optim.Optimizer
     load_optimizer(optimizer, data, "optimizer/")
     load_rng(generator, data, "")
     return json.loads(str(data["progress"])), data["settings"]
+
+
+def resume_training(settings, folder: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+                    generator: torch.Generator, start: dict) -> tuple[Path, dict]:
+    """Where a training stage snapshots (`FOLDER/snapshot.npz`: only ever its own folder) and the
+    progress it starts from: that of `--resume_from` (only read) or of its own snapshot, else `start`.
+    A snapshot that trained more epochs than `--epoch` is a UserError (it cannot be undone)."""
+    snapshot = Path(folder) / "snapshot.npz"
+    source = Path(settings.resume_from) if settings.resume_from else snapshot
+    progress = start
+    if source.exists():
+        progress, _ = load_snapshot(source, model, optimizer, generator)
+        print(f"resuming from {source} after {progress['epoch']} epochs" +
+              (f", {progress['iteration']} iterations" if "iteration" in progress else ""))
+    if progress["epoch"] > settings.epoch:
+        raise UserError(f"{source}: trained {progress['epoch']} epochs, more than --epoch {settings.epoch}; pass "
+                        "--no_resume to start over")
+    return snapshot, progress

@@ -27,8 +27,9 @@ from pathlib import Path
 from types import ModuleType
 
 from worldmodels import tags
+from worldmodels.artefacts import remove_temporaries
 from worldmodels.errors import UserError, report_errors
-from worldmodels.layout import stage_dir
+from worldmodels.layout import is_shared, lock_stage, release_locks, stage_dir
 from worldmodels.settings import STAGES, resolve
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,7 +54,10 @@ def load_stage(stage: str) -> ModuleType | None:
 
 
 def run_stage(tag: str, stage: str, flags: list[str], label: str | None = None) -> bool:
-    """Run one stage of `tag` unless it is complete; False if its script is not built."""
+    """Run one stage of `tag` unless it is complete for its settings and inputs (`worldmodels.records`);
+    False if its script is not built. A complete stage whose plots or GIFs are missing gets them
+    written again from its artefacts; a stage whose outputs were made from other settings or inputs
+    starts over (`--no_resume`), saying why."""
     module = load_stage(stage)
     if module is None:
         return False
@@ -62,12 +66,39 @@ def run_stage(tag: str, stage: str, flags: list[str], label: str | None = None) 
     if stage == "test":  # the random agent too, for the comparison of thesis 4.1.1.5
         runs.append([*runs[0], "--random_agent"])
     for argv in runs:
-        if module.is_complete(resolve(stage, argv)):
-            print(f"[{label}] complete for these settings; skipped")
-        else:
+        settings = resolve(stage, argv)
+        state = module.status(settings)
+        try:
+            if state.complete:
+                tidy_stage(settings, stage)
+                if state.missing:
+                    print(f"[{label}] complete; writing its missing {', '.join(state.missing)}")
+                    module.write_sidecars(settings)
+                else:
+                    print(f"[{label}] complete for these settings and inputs; skipped")
+                continue
+            if state.stale and "--no_resume" not in argv:
+                if is_shared(settings, stage):
+                    raise UserError(f"{stage_dir(settings, stage)}: {state.reason}, and the folder is another "
+                                    f"experiment's (--{stage.split('_')[-1]}_from): run that experiment's tag, "
+                                    "or give this one its own folder")
+                print(f"[{label}] {state.reason}: starting it over")
+                argv = [*argv, "--no_resume"]
+            elif state.reason not in ("not started", ""):
+                print(f"[{label}] {state.reason}")
             print(f"[{label}] {SCRIPTS[stage]} {' '.join(argv)}")
             module.main(argv)
+        finally:
+            release_locks()
     return True
+
+
+def tidy_stage(settings, stage: str) -> None:
+    """Remove what interrupted writers left in a complete stage's folder (under its lock)."""
+    folder = stage_dir(settings, stage)
+    lock_stage(folder)
+    for sub in [folder, *[p for p in folder.rglob("*") if p.is_dir()]]:
+        remove_temporaries(sub)
 
 
 def run_upstream(tag: str, until: str, flags: list[str]) -> None:
@@ -110,9 +141,24 @@ def run_evaluation(tag: str, name: str, step_flags: list[str], flags: list[str])
         module.main(argv)
 
 
+def check_pipeline(tag: str, flags: list[str]) -> None:
+    """Resolve the settings of every step of `tag`'s pipeline (and of the other tags' stages its
+    evaluations read), so that a bad value anywhere fails before the first stage starts."""
+    for name, *step_flags in tags.pipeline(tag):
+        if name in STAGES:
+            resolve(name, ["--tag", tag, *flags])
+            continue
+        module = importlib.import_module(f"worldmodels.{name}")
+        taken, _ = flags_taken(module.FLAGS, flags)
+        for other, stage in module.needs(["--tag", tag, *step_flags, *taken]):
+            for upstream in [n for n, *_ in tags.pipeline(other) if n in STAGES][:STAGES.index(stage) + 1]:
+                resolve(upstream, ["--tag", other, *flags])
+
+
 def run(tag: str, flags: list[str]) -> list[str]:
     """Run the steps of `tag`'s pipeline; return the names of those that ran or were complete."""
     steps = tags.pipeline(tag)  # an unknown tag or a bad pipeline fails here, before any work
+    check_pipeline(tag, flags)
     done = []
     for name, *step_flags in steps:
         if name not in STAGES:
@@ -131,7 +177,7 @@ def run(tag: str, flags: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("tag", help="the experiment tag (python -m worldmodels.tags lists them, and shows "
-                                    "a tag's pipeline)")
+                                    "a tag's pipeline), or a tag file of your own, PATH.toml")
     parser.add_argument("flags", nargs=argparse.REMAINDER,
                         help="run-time flags passed to every step, e.g. --data_dir DIR --cores N")
     args = parser.parse_args(argv)

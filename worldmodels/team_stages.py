@@ -44,11 +44,12 @@ from worldmodels.curriculum import Curriculum
 from worldmodels.devices import set_threads
 from worldmodels.errors import UserError
 from worldmodels.executors import Stragglers, make_executor
-from worldmodels.layout import prepare_stage, stage_dir
+from worldmodels.layout import finish_stage, prepare_stage, stage_dir
 from worldmodels.logs import CSVLog
 from worldmodels.mdnrnn import MODEL_FILE
 from worldmodels.media import write_gif
 from worldmodels.plots import plot_log
+from worldmodels.records import Inputs
 from worldmodels.team import MEMBERS, WIN, TeamJob, play_games, run_team_game, tally, team_shape, trial_setup
 from worldmodels.vae import VISION_FILE
 
@@ -150,6 +151,26 @@ def write_sample(settings, folder: Path, paths, shape, means: np.ndarray, genera
     write_gif(folder / "samples" / f"real_{generation:05d}.gif", result.frames[:, ::2, ::2], fps=8)
 
 
+def agent_inputs(settings) -> dict[str, Inputs]:
+    """The Vision and Model every learned agent uses (`worldmodels.records`)."""
+    vision, model = stage_dir(settings, "vision"), stage_dir(settings, "model")
+    return {VISION_FILE: Inputs(vision, (VISION_FILE,)), MODEL_FILE: Inputs(model, (MODEL_FILE,))}
+
+
+def write_pair_sidecars(settings, folder: Path) -> None:
+    """The pair's missing fitness curve and GIF, from `controller.npz` and its log."""
+    if not (folder / "rewards.png").exists():
+        ys = ["best", "mean"] + (["eval_win_rate"] if settings.eval_interval else [])
+        plot_log(folder / "log.csv", "generation", ys, folder / "rewards.png",
+                 title=f"Controller pair ({settings.opponent}): wins out of {settings.trials}")
+    data = load_npz(folder / CONTROLLER_FILE)
+    generation = data["settings"]["generation"]
+    if not (folder / "samples" / f"real_{generation:05d}.gif").exists():
+        paths = paths_of(settings)
+        shape = shape_for(settings.weights_type, settings.controller_inputs, paths)
+        write_sample(settings, folder, paths, shape, data["mean"], generation)
+
+
 def train_pair(settings) -> Path:
     """Stage 4 for Pommerman (the module's docstring); returns the controller's folder."""
     # 1. Settings; the Vision and Model every agent uses (thesis 3.1.4.3, Table 4.12).
@@ -162,7 +183,7 @@ def train_pair(settings) -> Path:
     set_threads(1)
     paths = paths_of(settings)
     shape = shape_for(settings.weights_type, settings.controller_inputs, paths)
-    folder = prepare_stage(settings, "controller")
+    folder = prepare_stage(settings, "controller", agent_inputs(settings))
 
     # 2. Two CMA-ES from x0 ~ N(0, I) each (thesis 3.1.4.3: each its own state), or the latest snapshot.
     snapshot = Path(settings.resume_from) if settings.resume_from else latest_snapshot(folder)
@@ -183,7 +204,7 @@ def train_pair(settings) -> Path:
     target = settings.target_cumulative_reward
     stragglers = None if settings.straggler_timeout == 0 else Stragglers(settings.straggler_timeout or None)
     with make_executor(settings.cores, cluster=settings.cluster, stragglers=stragglers) as executor, \
-            CSVLog(folder / "log.csv", COLUMNS) as log, \
+            CSVLog(folder / "log.csv", COLUMNS, resume_after=("generation", optimizers[0].generation)) as log, \
             tqdm(total=settings.generations, initial=optimizers[0].generation, unit="generation",
                  desc="controller pair", dynamic_ncols=True) as bar:
         while not any(es.stop(max_generations=settings.generations) for es in optimizers) and not (
@@ -216,15 +237,15 @@ def train_pair(settings) -> Path:
                 save_state(folder, optimizers, opponent, opponent_generation, curriculum, history, settings)
     save_state(folder, optimizers, opponent, opponent_generation, curriculum, history, settings)
 
-    # 4. The pair, its fitness curve and a GIF of it against SimpleAgents.
+    # 4. The pair, the record of what is complete, its fitness curve and a GIF of it against SimpleAgents.
+    (folder / "rewards.png").unlink(missing_ok=True)  # of an earlier run's log, if any
     means = np.stack([es.mean for es in optimizers]).astype(np.float32)
     save_npz(folder / CONTROLLER_FILE,
              {"mean": means, "best": np.stack([es.best_x for es in optimizers]).astype(np.float32)},
-             dataclasses.asdict(settings) | {"parameters": shape.parameters, "members": MEMBERS})
-    ys = ["best", "mean"] + (["eval_win_rate"] if settings.eval_interval else [])
-    plot_log(folder / "log.csv", "generation", ys, folder / "rewards.png",
-             title=f"Controller pair ({settings.opponent}): wins out of {settings.trials}")
-    write_sample(settings, folder, paths, shape, means, optimizers[0].generation)
+             dataclasses.asdict(settings) | {"parameters": shape.parameters, "members": MEMBERS,
+                                             "generation": optimizers[0].generation})
+    finish_stage(folder, [CONTROLLER_FILE])
+    write_pair_sidecars(settings, folder)
     best = max(h["best"] for h in history) if history else math.nan
     print(f"controller pair after {optimizers[0].generation} generations in {folder / CONTROLLER_FILE} "
           f"(best: {best:.0f} wins out of {settings.trials})")
@@ -233,9 +254,10 @@ def train_pair(settings) -> Path:
 
 # ------------------------------------------------------------------------------------ stage 5
 
-def pair_win_rate(settings, controller: dict) -> dict:
+def pair_win_rate(settings, controller: dict, inputs: dict[str, Inputs], record: str) -> dict:
     """Stage 5 for Pommerman: the win rate against SimpleAgents over --rollouts games; `controller`
-    holds the controller's settings (from its file, or the tag's for the random pair)."""
+    holds the controller's settings (from its file, or the tag's for the random pair); `inputs` and
+    `record` are test.py's (`worldmodels.records`)."""
     paths = paths_of(settings)
     shape = shape_for(controller["weights_type"], controller.get("controller_inputs"), paths)
     n = shape.parameters
@@ -247,7 +269,7 @@ def pair_win_rate(settings, controller: dict) -> dict:
         if not path.exists():
             raise UserError(f"{path}: no trained controller; run controller.py first (or test --random_agent)")
         pairs = [load_npz(path, {"mean": Field(np.float32, (MEMBERS, n))})["mean"]] * settings.rollouts
-    folder = prepare_stage(settings, "test")
+    folder = prepare_stage(settings, "test", inputs, record, resumable=False)
 
     # Every game against two SimpleAgents, its board, sides and corners seeded by its number.
     setups = [trial_setup(settings.seed, seeding.TEST, TEST_GAME, i) for i in range(settings.rollouts)]

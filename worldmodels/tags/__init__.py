@@ -20,6 +20,7 @@ keys and values of the wrong type are errors that name the file.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,7 @@ from typing import Any
 import tomllib
 
 from worldmodels.errors import UserError
-from worldmodels.settings import SETTINGS, STAGES, CommonSettings, coerce, field_types
+from worldmodels.settings import SETTINGS, STAGES, CommonSettings, check_name, check_value, coerce, field_types
 
 TAGS_DIR = Path(__file__).resolve().parent
 SECTIONS = ("common",) + tuple(SETTINGS)
@@ -52,12 +53,28 @@ def names() -> list[str]:
     return sorted(path.relative_to(TAGS_DIR).with_suffix("").as_posix() for path in TAGS_DIR.rglob("*.toml"))
 
 
+def is_file_tag(name: str) -> bool:
+    """Whether `name` is a tag file of the user's own (`--tag path/to/file.toml`), not a named tag."""
+    return name.endswith(".toml")
+
+
 def path_of(name: str) -> Path:
+    if is_file_tag(name):
+        path = Path(name)
+        if not path.is_file():
+            raise UserError(f"--tag {name}: no such tag file")
+        return path
     path = TAGS_DIR / f"{name}.toml"
     if not path.is_file() or TAGS_DIR not in path.resolve().parents:
         close = [known for known in names() if known.split("/")[0] == name.split("/")[0]] or names()
         raise UserError(f"--tag {name}: unknown tag (known: {', '.join(close)})")
     return path
+
+
+def folder_name(name: str) -> str:
+    """The experiment folder a tag's runs use by default: the tag with '/' as '-' (`dtc-mdn-dnc`), or a
+    tag file's name without `.toml`."""
+    return Path(name).stem if is_file_tag(name) else name.replace("/", "-")
 
 
 def load(name: str, _seen: tuple[str, ...] = ()) -> Tag:
@@ -67,19 +84,27 @@ def load(name: str, _seen: tuple[str, ...] = ()) -> Tag:
     path = path_of(name)
     try:
         raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as error:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise UserError(f"{path}: not valid TOML ({error})") from error
+    except OSError as error:
+        raise UserError(f"{path}: unreadable tag file ({error.strerror or error})") from error
     unknown = set(raw) - set(SECTIONS) - {"description", "extends", "pipeline"}
     if unknown:
         raise UserError(f"{path}: unknown section(s) {sorted(unknown)} (expected {list(SECTIONS)})")
     if not isinstance(raw.get("description"), str):
         raise UserError(f"{path}: needs a 'description' string")
     extends = raw.get("extends")
+    if extends is not None and not isinstance(extends, str):
+        raise UserError(f"{path}: extends: expected a tag name, got {extends!r}")
+    if extends and is_file_tag(extends) and is_file_tag(name):  # a user's tag file extends one beside it
+        extends = str(path.parent / extends)
     tag = (load(extends, _seen + (name,)) if extends else Tag(name, "", path))
     tag = Tag(name, raw["description"], path, extends,
               {section: dict(values) for section, values in tag.values.items()},
               _pipeline(path, raw["pipeline"]) if "pipeline" in raw else tag.pipeline)
     for section in SECTIONS:
+        if not isinstance(raw.get(section, {}), dict):
+            raise UserError(f"{path}: [{section}] must be a table of settings")
         for key, entry in raw.get(section, {}).items():
             tag.values.setdefault(section, {})[key] = _entry(path, section, key, entry)
     return tag
@@ -113,7 +138,12 @@ def _entry(path: Path, section: str, key: str, entry) -> tuple[Any, str]:
         raise UserError(f"{where}: unknown setting {key!r} for {section}")
     if key in ("tag", "data_dir", "cores", "gpu", "no_resume", "resume_from"):
         raise UserError(f"{where}: {key!r} is a run-time flag, not part of an experiment")
-    return coerce(annotations[key], entry["value"], where), entry["source"]
+    value = coerce(annotations[key], entry["value"], where)
+    f = next(f for f in dataclasses.fields(cls) if f.name == key)
+    check_value(f, value, where)
+    if f.metadata["name"] and value is not None:
+        value = check_name(value, where)
+    return value, entry["source"]
 
 
 def pipeline(name: str) -> tuple[tuple[str, ...], ...]:
@@ -123,8 +153,25 @@ def pipeline(name: str) -> tuple[tuple[str, ...], ...]:
 
 def preset(name: str, stage: str) -> dict[str, Any]:
     """The values a tag sets for `stage`: its [common] section, then the stage's own section."""
+    return preset_with_sources(name, stage)[0]
+
+
+def preset_with_sources(name: str, stage: str) -> tuple[dict[str, Any], dict[str, str]]:
+    """`preset`, and for each value where it is set (`FILE [SECTION] KEY`, for error messages)."""
     tag = load(name)
-    values = {key: value for key, (value, _) in tag.values.get("common", {}).items()}
-    values.update({key: value for key, (value, _) in tag.values.get(stage, {}).items()})
+    values, sources = {}, {}
+    for section in ("common", stage):
+        for key, (value, _) in tag.values.get(section, {}).items():
+            values[key] = value
+            sources[key] = f"{_defined_in(tag, section, key)} [{section}] {key}"
     values["tag"] = name
-    return values
+    return values, sources
+
+
+def _defined_in(tag: Tag, section: str, key: str) -> Path:
+    """The file of `tag`'s chain (it, then what it extends) that sets `key` in `section`."""
+    while True:
+        raw = tomllib.loads(tag.path.read_text())
+        if key in raw.get(section, {}) or tag.extends is None:
+            return tag.path
+        tag = load(tag.extends)
