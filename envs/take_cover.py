@@ -9,10 +9,24 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import signal
 import tempfile
 
 import gymnasium as gym
 import numpy as np
+
+from envs import engine_watchdog
+from worldmodels.errors import EngineCrash, UserError
+
+# The engine's shared memory, a file in /dev/shm (10.7 MB in vizdoom 1.3.2 at 160x120, 10.8 MB at
+# 320x240), falls under the file-size limit (`ulimit -f`); below it the engine cannot start, and
+# the binding crashes (SIGSEGV) instead of raising. 16 MiB leaves room for other versions.
+ENGINE_FILE_SIZE = 16 * 2**20
+
+# What the binding raises when its engine died or broke mid-episode (killed, out of memory); the
+# names that exist depend on the version.
+_ENGINE_ERRORS = ("ViZDoomUnexpectedExitException", "ViZDoomIsNotRunningException", "ViZDoomErrorException",
+                  "SignalException", "MessageQueueException", "SharedMemoryException")
 
 
 class DoomTakeCover(gym.Env):
@@ -60,6 +74,7 @@ class DoomTakeCover(gym.Env):
         width, height = map(int, resolution.split("x"))
         self.action_space = gym.spaces.MultiBinary(2)
         self.observation_space = gym.spaces.Box(0, 255, (height, width, 3), np.uint8)
+        _check_file_size_limit()
 
         # ViZDoom writes an ini file and a working folder; keep both out of the user's directory.
         self._workdir = tempfile.mkdtemp(prefix="vizdoom-")
@@ -70,27 +85,37 @@ class DoomTakeCover(gym.Env):
         game.set_window_visible(False)
         game.set_sound_enabled(False)
         game.set_doom_config_path(os.path.join(self._workdir, "_vizdoom.ini"))
-        with contextlib.chdir(self._workdir):
-            game.init()
+        self._errors = tuple(getattr(vizdoom, name) for name in _ENGINE_ERRORS if hasattr(vizdoom, name))
+        # The engine's command line holds its config folder: the watchdog kills it by that if this
+        # process dies without closing it (kill -9), even while it is still starting.
+        engine_watchdog.watch(self._workdir + os.sep)
         self._game = game
+        try:
+            with contextlib.chdir(self._workdir), _sigint_blocked():
+                game.init()
+        except BaseException:
+            self.close()  # a Ctrl-C held off during init() is raised here: close the engine it started
+            raise
         self._screen = np.zeros(self.observation_space.shape, np.uint8)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         # The engine's own generator is reseeded from ours, so reset(seed=s) replays one episode.
-        self._game.set_seed(int(self.np_random.integers(0, 2**31 - 1)))
-        self._game.new_episode()
-        self._screen = self._read_screen()
+        with self._engine_crashes():
+            self._game.set_seed(int(self.np_random.integers(0, 2**31 - 1)))
+            self._game.new_episode()
+            self._screen = self._read_screen()
         return self._screen, {}
 
     def step(self, action):
         buttons = np.asarray(action)
         if buttons.shape != (2,) or not ((buttons == 0) | (buttons == 1)).all():
             raise ValueError(f"DoomTakeCover: expected an action of two 0/1 buttons, got {action!r}")
-        reward = float(self._game.make_action([int(b) for b in buttons]))
-        terminated = self._game.is_episode_finished()
-        if not terminated:
-            self._screen = self._read_screen()
+        with self._engine_crashes():
+            reward = float(self._game.make_action([int(b) for b in buttons]))
+            terminated = self._game.is_episode_finished()
+            if not terminated:
+                self._screen = self._read_screen()
         return self._screen, reward, terminated, False, {}
 
     def render(self):
@@ -100,12 +125,48 @@ class DoomTakeCover(gym.Env):
 
     def close(self):
         if getattr(self, "_game", None) is not None:
-            self._game.close()
+            with contextlib.suppress(*self._errors):  # an engine that crashed is closed already
+                self._game.close()
             self._game = None
         if getattr(self, "_workdir", None):
             shutil.rmtree(self._workdir, ignore_errors=True)
+            engine_watchdog.forget(self._workdir + os.sep)
             self._workdir = None
 
     def _read_screen(self) -> np.ndarray:
         state = self._game.get_state()
         return self._screen if state is None else np.ascontiguousarray(state.screen_buffer)
+
+    @contextlib.contextmanager
+    def _engine_crashes(self):
+        """The binding's errors of a dead or broken engine, as `EngineCrash` (the episode can be
+        replayed from its seed with a fresh engine)."""
+        try:
+            yield
+        except self._errors as error:
+            raise EngineCrash(f"ViZDoom's engine crashed ({type(error).__name__}: {error})") from error
+
+
+@contextlib.contextmanager
+def _sigint_blocked():
+    """Start the engine with SIGINT blocked (a native thread forks it, inheriting this thread's
+    mask, which exec keeps). A Ctrl-C at the terminal signals the whole foreground process group:
+    an engine interrupted while it starts makes the binding crash (SIGSEGV in DoomController::close,
+    vizdoom 1.3.2), and one interrupted later dies before this process can close it. The process
+    that started it closes it instead; a Ctrl-C meanwhile is held off until init() returns."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def _check_file_size_limit() -> None:
+    """Refuse a file-size limit too small for the engine's shared memory, on which the binding
+    would crash (SIGSEGV) instead of raising."""
+    import resource
+
+    limit, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
+    if limit != resource.RLIM_INFINITY and limit < ENGINE_FILE_SIZE:
+        raise UserError(f"/dev/shm: ViZDoom's engine needs a file-size limit (ulimit -f) of at least "
+                        f"{ENGINE_FILE_SIZE // 1024} KiB for its shared memory; it is {limit // 1024} KiB here")

@@ -23,6 +23,11 @@ class UserError(Exception):
     """An error the user can fix; its message is one line naming the file, flag or value."""
 
 
+class EngineCrash(RuntimeError):
+    """A game's engine, a process of its own (ViZDoom's), died or broke mid-episode (killed, out of
+    memory): the episode can be replayed from its seed with a fresh engine."""
+
+
 def report_errors(main: F) -> F:
     """Decorate a stage's command-line entry point: a `UserError` becomes one line and exit 2,
     Ctrl-C a short note and exit 130 (artefacts are written atomically, so nothing is half-written)."""

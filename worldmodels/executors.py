@@ -21,6 +21,7 @@ import multiprocessing
 import os
 import signal
 import statistics
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures.process import BrokenProcessPool
@@ -102,10 +103,20 @@ def _on_terminate(signum, frame) -> None:
     os._exit(128 + signum)
 
 
-def _init_worker() -> None:
+def _exit_with(parent: int) -> None:
+    """Terminate this worker once `parent` is gone: a worker whose parent was killed with -9 would
+    finish its task and then wait for the next one forever, holding the parent's output pipes (a
+    `| tee` hangs) and its engines. SIGTERM, so that its handler closes them on the main thread."""
+    while os.getppid() == parent:
+        time.sleep(POLL_SECONDS)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _init_worker(parent: int) -> None:
     # Ctrl-C is the parent's to handle; a worker interrupted mid-task would only print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_terminate)
+    threading.Thread(target=_exit_with, args=(parent,), name="exit-with-parent", daemon=True).start()
     try:
         import torch
 
@@ -210,7 +221,7 @@ class ProcessExecutor:
         try:
             # Spawned workers inherit the environment as it is now, not this process's threads.
             pool = cf.ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                          initializer=_init_worker)
+                                          initializer=_init_worker, initargs=(os.getpid(),))
             # Start the workers while the variables are set (the pool spawns them lazily).
             list(pool.map(int, range(self.workers)))
         finally:

@@ -25,8 +25,11 @@ def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float = 30.0, sc
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
         raise ValueError(f"write_gif: expected (T, H, W, 3) uint8 frames, got {frames.shape} {frames.dtype}")
     path = Path(path)
+    # Encoded in memory, then written: a write that fails (a full disk, `ulimit -f`) inside the
+    # imageio plugin failed again in its __del__, printing a traceback after the one-line error.
+    data = iio.imwrite("<bytes>", upscale(frames, scale), extension=".gif", duration=1000.0 / fps, loop=0)
     with atomic_write(path) as temporary:
-        iio.imwrite(temporary, upscale(frames, scale), extension=".gif", duration=1000.0 / fps, loop=0)
+        temporary.write_bytes(data)
     return path
 
 
@@ -35,8 +38,9 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:
     import imageio.v3 as iio
 
     path = Path(path)
+    data = iio.imwrite("<bytes>", np.asarray(image, np.uint8), extension=".png")  # as write_gif
     with atomic_write(path) as temporary:
-        iio.imwrite(temporary, np.asarray(image, np.uint8), extension=".png")
+        temporary.write_bytes(data)
     return path
 
 

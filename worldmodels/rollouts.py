@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from worldmodels import seeding
-from worldmodels.artefacts import Field, load_npz, save_npz
-from worldmodels.errors import UserError
+from worldmodels.artefacts import Field, array_headers, load_npz, save_npz
+from worldmodels.errors import EngineCrash, UserError
 from worldmodels.random_policy import RandomPolicy
 
 
@@ -104,6 +104,13 @@ def _env(game: str, frame_resize: int, max_episode_steps: int):
     return _ENVS[key]
 
 
+def _drop_env(game: str, frame_resize: int, max_episode_steps: int) -> None:
+    """Close and forget the environment of a crashed engine; the next `_env` call builds a fresh one."""
+    env = _ENVS.pop((game, frame_resize, max_episode_steps), None)
+    if env is not None:
+        env.close()
+
+
 def play_rollout(env, policy: RandomPolicy, env_seed: int, action_dim: int) -> dict[str, np.ndarray]:
     """Play one episode: the frame before each action and the last one, and what each action gave."""
     frame, _ = env.reset(seed=env_seed)
@@ -150,15 +157,34 @@ def collect_rollout(job: RolloutJob) -> RolloutResult:
         except UserError as error:
             reason = f"{error}; redoing it"
     start = time.perf_counter()
+    status = "redone" if reason else "collected"
+    try:
+        arrays = _play_job(job, spec)
+    except EngineCrash as error:
+        # An engine that died (killed, out of memory) is replaced, and the rollout replayed from its
+        # seeds, which gives the same file; a second crash is the user's to look into.
+        _drop_env(job.game, job.frame_resize, job.max_episode_steps)
+        try:
+            arrays = _play_job(job, spec)
+        except EngineCrash as again:
+            _drop_env(job.game, job.frame_resize, job.max_episode_steps)
+            raise UserError(f"{path}: rollout {job.rollout_id}: {again}, again after a retry with a fresh "
+                            "engine; completed rollouts are kept, rerun to resume") from again
+        crash = f"rollout {job.rollout_id}: {error}; replayed it with a fresh engine"
+        reason = f"{reason}; {crash}" if reason else crash
+    save_npz(path, arrays, job.identity | {"rollout_id": job.rollout_id})
+    return RolloutResult(job.rollout_id, status, len(arrays["actions"]),
+                         float(arrays["rewards"].sum()), bool(arrays["terminated"][-1]),
+                         time.perf_counter() - start, path.stat().st_size, reason)
+
+
+def _play_job(job: RolloutJob, spec) -> dict[str, np.ndarray]:
+    """Play rollout `job.rollout_id` from its seeds alone, so that playing it again gives the same arrays."""
     env = _env(job.game, job.frame_resize, job.max_episode_steps)
     env_seed, rng = rollout_seeds(job.seed, job.rollout_id)
     policy = RandomPolicy(spec.action_low, spec.action_high, rng, job.balance_no_actions,
                           job.force_actions, job.repeat_probability)
-    arrays = play_rollout(env, policy, env_seed, spec.action_dim)
-    save_npz(path, arrays, job.identity | {"rollout_id": job.rollout_id})
-    return RolloutResult(job.rollout_id, "redone" if reason else "collected", len(arrays["actions"]),
-                         float(arrays["rewards"].sum()), bool(arrays["terminated"][-1]),
-                         time.perf_counter() - start, path.stat().st_size, reason)
+    return play_rollout(env, policy, env_seed, spec.action_dim)
 
 
 # The key of a rollout's observations: pixel `frames`, or Pommerman's flattened `states` (the thesis
@@ -168,22 +194,11 @@ OBSERVATION_KEYS = ("frames", "states")
 
 def frame_count(path: str | Path) -> int:
     """T + 1 of a rollout file, read from its observations' header without decompressing them."""
-    import zipfile
-
-    try:
-        with zipfile.ZipFile(path) as archive:
-            names = set(archive.namelist())
-            key = next((k for k in OBSERVATION_KEYS if f"{k}.npy" in names), None)
-            if key is None:
-                raise KeyError(f"no {' or '.join(OBSERVATION_KEYS)} array")
-            with archive.open(f"{key}.npy") as file:
-                major, _ = np.lib.format.read_magic(file)
-                read_header = (np.lib.format.read_array_header_1_0 if major == 1
-                               else np.lib.format.read_array_header_2_0)
-                shape, _, _ = read_header(file)
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
-        raise UserError(f"{path}: corrupt or unreadable rollout ({error})") from error
-    return int(shape[0])
+    headers = array_headers(path)
+    key = next((k for k in OBSERVATION_KEYS if k in headers), None)
+    if key is None:
+        raise UserError(f"{path}: corrupt or unreadable rollout (no {' or '.join(OBSERVATION_KEYS)} array)")
+    return int(headers[key][0][0])
 
 
 def load_frames(path: str) -> np.ndarray:
