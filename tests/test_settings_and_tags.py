@@ -159,6 +159,65 @@ def test_bad_flag_values_name_the_flag(argv, message):
         resolve("model", argv)
 
 
+@pytest.mark.parametrize("stage, argv, message", [
+    ("controller", ["--done_threshold", "nan"], "--done_threshold: expected a finite number, got nan"),
+    ("controller", ["--done_threshold", "1.5"], "--done_threshold: expected a value <= 1.0, got 1.5"),
+    ("controller", ["--temperature", "nan"], "--temperature: expected a finite number, got nan"),
+    ("controller", ["--temperature", "0"], "--temperature: expected a value > 0.0, got 0.0"),
+    ("controller", ["--sigma_init", "nan"], "--sigma_init: expected a finite number, got nan"),
+    ("controller", ["--sigma_init", "inf"], "--sigma_init: expected a finite number, got inf"),
+    ("controller", ["--sigma_init", "0"], "--sigma_init: expected a value > 0.0, got 0.0"),
+    ("controller", ["--mu", "0"], "--mu: expected a value > 0.0, got 0.0"),
+    ("controller", ["--mu", "1.5"], r"--mu: expected a share in \(0, 1\) .* or a count in \[1, 64\], got 1.5"),
+    ("controller", ["--mu", "0.01", "--lambda_", "8"], "--mu: expected a share in .* selects at least one"),
+    ("controller", ["--target_cumulative_reward", "inf"], "--target_cumulative_reward: expected a finite number"),
+    ("controller", ["--curriculum", "0,5"], "--curriculum: START must be at least 1 step, got 0"),
+    ("controller", ["--curriculum", "50,-5"], "--curriculum: expected a value >= 0, got"),
+    ("controller", ["--cluster", "foo://bar"], "--cluster: expected tcp://HOST:PORT .* got 'foo://bar'"),
+    ("controller", ["--cluster", "local:0"], "--cluster: expected .* local:N with N >= 1 workers, got 'local:0'"),
+    ("controller", ["--straggler_timeout", "nan"], "--straggler_timeout: expected a finite number"),
+    ("model", ["--learning_rate", "nan"], "--learning_rate: expected a finite number, got nan"),
+    ("model", ["--learning_rate", "0"], "--learning_rate: expected a value > 0.0, got 0.0"),
+    ("model", ["--validation_fraction", "1.0"], "--validation_fraction: expected a value < 1.0, got 1.0"),
+    ("model", ["--validation_fraction", "2.0"], "--validation_fraction: expected a value < 1.0, got 2.0"),
+    ("model", ["--done_pos_weight", "0"], "--done_pos_weight: expected a value > 0.0, got 0.0"),
+    ("model", ["--sample_temperature", "-1"], "--sample_temperature: expected a value > 0.0"),
+    ("vision", ["--hidden_dims", "512,0"], r"--hidden_dims: expected a value >= 1, got \(512, 0\)"),
+    ("vision", ["--kl_tolerance", "nan"], "--kl_tolerance: expected a finite number, got nan"),
+    ("random_rollouts", ["--repeat_probability", "1.5"], "--repeat_probability: expected a value <= 1.0, got 1.5"),
+    ("random_rollouts", ["--repeat_probability", "nan"], "--repeat_probability: expected a finite number"),
+    ("random_rollouts", ["--frame_resize", "100000"], "--frame_resize: expected a value <= 1024"),
+    ("test", ["--experiment_name", "../../x"], "--experiment_name: '../../x' is not a plain folder name"),
+    ("test", ["--experiment_name", "/x"], "--experiment_name: '/x' is not a plain folder name"),
+    ("test", ["--experiment_name", ".hidden"], "--experiment_name: '.hidden' is not a plain folder name"),
+    ("vision", ["--rollouts_from", "../other"], "--rollouts_from: '../other' is not a plain folder name"),
+    ("model", ["--vision_from", "/abs"], "--vision_from: '/abs' is not a plain folder name"),
+    ("controller", ["--model_from", "a/../../b"], "--model_from: 'a/../../b' is not a plain folder name"),
+    ("model", ["--resume_from", "/no/such/snapshot.npz"], "--resume_from: /no/such/snapshot.npz: no readable"),
+])
+def test_values_outside_their_range_are_refused_naming_the_flag(stage, argv, message):
+    with pytest.raises(UserError, match=message):
+        resolve(stage, argv)
+
+
+def test_a_tags_spelling_of_a_folder_name_maps_to_its_folder():
+    assert resolve("vision", ["--rollouts_from", "dtc-quick/mdn-lstm"]).rollouts_from == "dtc-quick-mdn-lstm"
+    assert resolve("vision", ["--tag", "dtc/mdn-lstm"]).experiment_name == "dtc-mdn-lstm"
+
+
+def test_a_bad_value_from_a_tag_file_names_the_file_and_key(tmp_path):
+    (tmp_path / "mine.toml").write_text('description = "x"\nextends = "smoke/DoomTakeCover"\n[common]\n'
+                                        'experiment_name = { value = "../../escape", source = "x" }\n')
+    with pytest.raises(UserError, match=r"mine.toml \[common\] experiment_name: '../../escape' is not a plain"):
+        resolve("vision", ["--tag", str(tmp_path / "mine.toml")])
+    (tmp_path / "mine.toml").write_text('description = "x"\nextends = "smoke/DoomTakeCover"\n[controller]\n'
+                                        'mu = { value = 1.5, source = "x" }\n')
+    with pytest.raises(UserError, match=r"mine.toml \[controller\] mu: expected a share"):
+        resolve("controller", ["--tag", str(tmp_path / "mine.toml")])
+    settings = resolve("controller", ["--tag", str(tmp_path / "mine.toml"), "--mu", "0.5"])  # the flag wins
+    assert settings.mu == 0.5 and settings.experiment_name == "mine"
+
+
 def test_unparsable_flags_exit_2(capsys):
     with pytest.raises(SystemExit) as exit_:
         resolve("model", ["--hidden_dim", "many"])
