@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import os
-
+import numpy as np
 import pytest
 
-from worldmodels import run, tags
+from worldmodels import dnc_vs_lstm, run, tags
+from worldmodels.artefacts import load_npz, save_npz
 from worldmodels.errors import UserError
 from worldmodels.settings import STAGES
 
@@ -57,10 +57,14 @@ def test_the_no_vision_dnc_tag_runs_rollouts_both_models_and_the_dnc_vs_lstm_tes
     assert "[dnc_vs_lstm] complete for these settings and inputs; skipped" in out
     assert out[out.index("Share of"):] == table.split("written:")[0]
 
-    later = models["lstm"].stat().st_mtime + 10  # the LSTM trained further: the test runs again
-    os.utime(models["lstm"], (later, later))
-    run.run(NO_VISION, flags)
-    assert f"[dnc_vs_lstm] python -m worldmodels.dnc_vs_lstm --tag {NO_VISION}" in capsys.readouterr().out
+    weights = load_npz(models["lstm"])  # another LSTM than the results are of: they are not current
+    save_npz(models["lstm"], {k: v * 1.01 if v.dtype == np.float32 else v for k, v in weights.items()
+                              if k != "settings"}, weights["settings"])
+    assert not dnc_vs_lstm.is_complete(["--tag", NO_VISION, *flags])
+    run.run(NO_VISION, flags)  # the LSTM's stage writes its own Model again; then the results are its
+    out = capsys.readouterr().out
+    assert "model.npz is not the file this stage wrote (changed or corrupt); it is written again" in out
+    assert "[dnc_vs_lstm] complete for these settings and inputs; skipped" in out
 
 
 def test_the_reconstruction_test_runs_after_the_visions_it_compares(tmp_path, monkeypatch, capsys):

@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from envs import canonical_game
 from envs.pommerman.constants import NUM_ACTIONS
-from worldmodels import seeding, tags
+from worldmodels import records, seeding, tags
 from worldmodels.artefacts import atomic_write, read_json, write_json
 from worldmodels.data import Episode, episode_batch, one_hot_actions
 from worldmodels.devices import set_threads, torch_device
@@ -47,6 +47,7 @@ from worldmodels.executors import make_executor
 from worldmodels.layout import experiment_dir
 from worldmodels.mdnrnn import MODEL_FILE, load_model
 from worldmodels.plots import plot_bars
+from worldmodels.records import Inputs
 from worldmodels.rollouts import play_random_game
 from worldmodels.settings import build_parser, identity, setting, validate
 from worldmodels.state_frames import PARTS, decode, part_correct, random_expectation, value_share
@@ -249,17 +250,27 @@ def results_path(settings: DncVsLstmSettings) -> Path:
     return experiment_dir(settings) / "test" / f"{RESULTS}.json"
 
 
+def model_inputs(settings: DncVsLstmSettings) -> dict[str, Inputs]:
+    """The two Models the test reads (`worldmodels.records`)."""
+    return {f"the {kind.upper()} Model": Inputs(path.parent, (path.name,))
+            for kind, path in model_paths(settings).items()}
+
+
 def is_complete(argv: list[str]) -> bool:
-    """Whether the results on disk are for these settings and these Models as they are now: a Model
-    trained further since (its file newer than the results) makes the test run again."""
+    """Whether the results on disk are for these settings and these Models as they are now (by their
+    digests): a Model trained further or again makes the test run again."""
     settings = resolve_settings(argv)
     path = results_path(settings)
     if not path.exists():
         return False
-    summary, paths = read_json(path), model_paths(settings)
-    return (all(summary["settings"].get(key) == value for key, value in identity(settings).items())
-            and summary["models"] == {kind: str(p) for kind, p in paths.items()}
-            and all(p.exists() and p.stat().st_mtime <= path.stat().st_mtime for p in paths.values()))
+    summary = read_json(path)
+    try:
+        inputs = records.digest_inputs(model_inputs(settings))
+    except UserError:
+        return False
+    return (isinstance(summary, dict) and isinstance(summary.get("settings"), dict)
+            and all(summary["settings"].get(key) == value for key, value in identity(settings).items())
+            and not records.changed_inputs(summary.get("inputs", {}), inputs))
 
 
 def print_saved(argv: list[str]) -> None:
@@ -276,6 +287,7 @@ def main(argv: list[str] | None = None) -> Path:
     device = torch_device(settings.gpu)
     set_threads(settings.cores)
     models = load_models(model_paths(settings), device)
+    inputs = records.digest_inputs(model_inputs(settings))  # what the results are of
     policy = rollout_policy(settings, models["lstm"][1])
 
     # 2. Fresh random games, seeded apart from every training rollout (thesis 4.3.2.2).
@@ -303,7 +315,7 @@ def main(argv: list[str] | None = None) -> Path:
     folder = experiment_dir(settings) / "test"
     summary = {"settings": dataclasses.asdict(settings), "policy": policy, "games": settings.rollouts,
                "rollouts": len(episodes), "transitions": transitions,
-               "models": {kind: str(path) for kind, (_, _, path) in models.items()},
+               "models": {kind: str(path) for kind, (_, _, path) in models.items()}, "inputs": inputs,
                "shares": {c: {part: float(r[0][p]) for p, part in enumerate(PARTS)} for c, r in results.items()},
                "value_shares": {c: {part: float(r[1][p]) for p, part in enumerate(PARTS)} for c, r in results.items()}}
     write_results(folder, results, summary)

@@ -34,11 +34,12 @@ import numpy as np
 import torch
 
 from envs.pommerman import FRAME_LAYOUT
-from worldmodels import seeding
+from worldmodels import records, seeding
 from worldmodels.artefacts import atomic_write, read_json, write_json
 from worldmodels.errors import UserError, report_errors
 from worldmodels.layout import stage_dir, upstream_settings
 from worldmodels.plots import plot_bars
+from worldmodels.records import Inputs
 from worldmodels.rollouts import play_random_game
 from worldmodels.settings import VisionSettings, resolve
 from worldmodels.state_frames import PARTS as SCORED_PARTS
@@ -151,17 +152,28 @@ def needs(argv: list[str]) -> list[tuple[str, str]]:
     return [(tag, "vision") for tag in parse(argv)[0].compare]
 
 
+def vision_inputs(compared) -> dict[str, Inputs]:
+    """The Visions the test reads, in order (`worldmodels.records`)."""
+    return {f"Vision {i + 1} ({settings.tag or settings.experiment_name})":
+            Inputs(stage_dir(settings, "vision"), (VISION_FILE,)) for i, settings in enumerate(compared)}
+
+
 def is_complete(argv: list[str]) -> bool:
-    """Whether the results on disk are for these games and seed and these Visions as they are now: a
-    Vision trained further since (its file newer than the results) makes the test run again."""
+    """Whether the results on disk are for these games and seed and these Visions as they are now (by
+    their digests): a Vision trained further or again makes the test run again."""
     own, compared = parse(argv)
     path = stage_dir(compared[0], "vision") / RESULTS_JSON
     if not path.exists():
         return False
-    recorded, visions = read_json(path), [stage_dir(s, "vision") / VISION_FILE for s in compared]
-    return ((recorded["games"], recorded["seed"], recorded["visions"]) == (own.games, compared[0].seed,
-                                                                           [str(v) for v in visions])
-            and all(v.exists() and v.stat().st_mtime <= path.stat().st_mtime for v in visions))
+    recorded = read_json(path)
+    try:
+        inputs = records.digest_inputs(vision_inputs(compared))
+    except UserError:
+        return False
+    return (isinstance(recorded, dict)
+            and (recorded.get("games"), recorded.get("seed")) == (own.games, compared[0].seed)
+            and recorded.get("inputs", {}).keys() == inputs.keys()
+            and not records.changed_inputs(recorded["inputs"], inputs))
 
 
 def print_saved(argv: list[str]) -> None:
@@ -176,6 +188,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     own, compared = parse(argv)
     settings = compared[0]
     visions = [load_pommerman_vision(s) for s in compared]
+    inputs = records.digest_inputs(vision_inputs(compared))  # what the results are of
 
     # 2. Fresh random games, played like the rollouts the first Vision was trained on (thesis 5.3).
     rollouts = upstream_settings(stage_dir(settings, "random_rollouts"), "random_rollouts")
@@ -189,6 +202,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     write_results(folder, results, {label: kind for _, label, kind in visions}, len(states), own.games)
     write_json(folder / RESULTS_JSON, {"visions": [str(stage_dir(s, "vision") / VISION_FILE) for s in compared],
                                        "games": own.games, "frames": len(states), "seed": settings.seed,
+                                       "inputs": inputs,
                                        "columns": list(results), "shares": results})  # (JSON sorts keys)
     print(f"written: {folder / RESULTS_CSV}, {folder / RESULTS_PNG}, {folder / RESULTS_JSON}")
     return results
