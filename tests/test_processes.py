@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import resource
 import select
 import signal
@@ -13,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import random_rollouts
@@ -216,7 +218,7 @@ def test_an_engine_that_crashes_once_is_replaced_and_the_rollout_replayed(tmp_pa
     capsys.readouterr()
     summary = random_rollouts.main([*SMOKE, "--data_dir", str(tmp_path / "crashed")])
     assert summary.collected == 3
-    assert "warning: rollout 1: ViZDoom's engine crashed" in capsys.readouterr().out
+    assert re.search(r"warning: \S+rollout_000001.npz: rollout 1: ViZDoom's engine crashed", capsys.readouterr().out)
     for path in folder_of(tmp_path / "plain").glob("rollout_*.npz"):
         assert (folder_of(tmp_path / "crashed") / path.name).read_bytes() == path.read_bytes()
 
@@ -230,7 +232,7 @@ def test_an_engine_that_crashes_twice_is_one_line_and_exit_2(tmp_path, monkeypat
     [line] = messages(capsys.readouterr().err)
     assert line.startswith(f"error: {folder_of(tmp_path) / 'rollout_000001.npz'}: rollout 1: ViZDoom's engine "
                            "crashed (ViZDoom")  # the binding's exception, which depends on its version
-    assert line.endswith("again after a retry with a fresh engine; completed rollouts are kept, rerun to resume")
+    assert line.endswith("again after a retry with a fresh engine; completed work is kept, rerun to resume")
     assert sorted(p.name for p in folder_of(tmp_path).glob("rollout_*.npz")) == ["rollout_000000.npz"]
     assert_only_complete_files(tmp_path)
 
@@ -248,3 +250,36 @@ def test_a_workers_engine_killed_mid_run_gives_the_same_files(tmp_path, start_st
     assert "replayed it with a fresh engine" in out
     for path in folder_of(tmp_path / "plain").glob("rollout_*.npz"):
         assert (folder_of(tmp_path / "killed") / path.name).read_bytes() == path.read_bytes()
+
+
+def test_an_episode_whose_engine_crashes_is_replayed_once_with_a_fresh_engine(monkeypatch):
+    """Stages 4 and 5 (`worldmodels.agent.run_episode`): one crash replays the episode, two are one line."""
+    from types import SimpleNamespace
+
+    from worldmodels import agent
+    from worldmodels.errors import EngineCrash, UserError
+
+    built, closed, played = [], [], []
+
+    class Env:
+        def close(self):
+            closed.append(self)
+
+    def play(env, vae, model, shape, params, seed, record, fail=frozenset({1})):
+        played.append(env)
+        if len(played) in fail:
+            raise EngineCrash("ViZDoom's engine crashed (test)")
+        return agent.EpisodeResult(7.0, 3, 0.0)
+
+    monkeypatch.setattr(agent, "_WORKER", {})
+    monkeypatch.setattr(agent, "play_episode", play)
+    monkeypatch.setattr(agent, "closed_at_exit", lambda build: built.append(Env()) or built[-1])
+    monkeypatch.setattr("worldmodels.vae.load_vision", lambda path: (None, {}))
+    monkeypatch.setattr("worldmodels.mdnrnn.load_model", lambda path: (None, {}))
+    job = agent.EpisodeJob("vision.npz", "model.npz", SimpleNamespace(game="DoomTakeCover"), np.zeros(1, np.float32),
+                           5, None)
+    assert agent.run_episode(job).reward == 7.0
+    assert len(built) == 2 and closed == [built[0]] and played == built  # the replay ran on a fresh engine
+    monkeypatch.setattr(agent, "play_episode", lambda *args: play(*args, fail=frozenset(range(10))))
+    with pytest.raises(UserError, match=r"^episode of seed 5: ViZDoom's engine crashed \(test\), again after a retry"):
+        agent.run_episode(job)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from worldmodels.executors import closed_at_exit, replayed_after_a_crash
 from worldmodels.policy import ControllerShape, act, controller_features
 from worldmodels.vae import frames_to_tensor
 
@@ -67,17 +68,27 @@ _WORKER: dict[tuple, tuple] = {}
 
 
 def run_episode(job: EpisodeJob) -> EpisodeResult:
-    """Task: build (once per worker process) the env, Vision and Model, and play one episode."""
+    """Task: build (once per worker process) the env, Vision and Model, and play one episode (again,
+    with a fresh engine, if the engine crashed)."""
     key = (job.vision_path, job.model_path, job.shape.game, job.max_episode_steps, job.frame_resize)
-    if key not in _WORKER:
+
+    def build():
         from envs import make_env
-        from worldmodels.executors import closed_at_exit
         from worldmodels.mdnrnn import load_model
         from worldmodels.vae import load_vision
 
         torch.set_num_threads(1)
         env = closed_at_exit(lambda: make_env(job.shape.game, job.frame_resize, job.max_episode_steps))
         _WORKER[key] = (env, load_vision(job.vision_path)[0], load_model(job.model_path)[0])
-    env, vae, model = _WORKER[key]
-    return play_episode(env, vae, model, job.shape, job.params, job.env_seed, job.record)
+    def play():
+        if key not in _WORKER:
+            build()
+        env, vae, model = _WORKER[key]
+        return play_episode(env, vae, model, job.shape, job.params, job.env_seed, job.record)
+
+    def drop():
+        if key in _WORKER:
+            _WORKER.pop(key)[0].close()
+
+    return replayed_after_a_crash(play, drop, f"episode of seed {job.env_seed}")
 

@@ -58,20 +58,28 @@ _ENVS: dict[tuple, object] = {}
 def real_survival(job: tuple[str, str, int, int | None]) -> int:
     """Task: steps survived by an open-loop policy in the real game, `job` = (game, policy, seed, cap)."""
     from envs import make_env
-    from worldmodels.executors import closed_at_exit
+    from worldmodels.executors import closed_at_exit, replayed_after_a_crash
 
     game, policy, seed, cap = job
     steps = cap or game_spec(game).max_episode_steps
     actions = policy_actions(game, policy, steps, np.random.default_rng(seed))
-    if (game, cap) not in _ENVS:  # one engine per worker process: starting ViZDoom costs more than an episode
-        _ENVS[game, cap] = closed_at_exit(lambda: make_env(game, 64, cap))
-    env = _ENVS[game, cap]
-    env.reset(seed=seed)
-    for t, action in enumerate(actions, start=1):
-        _, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            return t
-    return steps
+
+    def play() -> int:
+        if (game, cap) not in _ENVS:  # one engine per worker process: starting ViZDoom costs more than an episode
+            _ENVS[game, cap] = closed_at_exit(lambda: make_env(game, 64, cap))
+        env = _ENVS[game, cap]
+        env.reset(seed=seed)
+        for t, action in enumerate(actions, start=1):
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                return t
+        return steps
+
+    def drop() -> None:
+        if (game, cap) in _ENVS:
+            _ENVS.pop((game, cap)).close()
+
+    return replayed_after_a_crash(play, drop, f"{policy} episode of seed {seed}")
 
 
 @torch.no_grad()

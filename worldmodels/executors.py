@@ -28,7 +28,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
-from worldmodels.errors import UserError
+from worldmodels.errors import EngineCrash, UserError
 
 # One BLAS/OpenMP thread per worker: the parallelism is across workers (thesis 3.1.1).
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
@@ -92,6 +92,26 @@ def closed_at_exit(build: Callable[[], Any]) -> Any:
         built = build()
         at_exit(built.close)
     return built
+
+
+def replayed_after_a_crash(play: Callable[[], Any], drop: Callable[[], None], what: str, warn: list | None = None):
+    """`play()`, once more with a fresh engine if its engine crashed (`EngineCrash`: killed, out of
+    memory): `drop()` closes and forgets the environment so that the replay builds a new one. A task
+    carries its seeds, so the replay gives the same result; a second crash is a UserError naming
+    `what`. The first crash's message is appended to `warn` when given."""
+    try:
+        return play()
+    except EngineCrash as error:
+        drop()
+        try:
+            result = play()
+        except EngineCrash as again:
+            drop()
+            raise UserError(f"{what}: {again}, again after a retry with a fresh engine; completed work is kept, "
+                            "rerun to resume") from again
+        if warn is not None:
+            warn.append(f"{what}: {error}; replayed it with a fresh engine")
+        return result
 
 
 def _on_terminate(signum, frame) -> None:

@@ -16,7 +16,8 @@ import numpy as np
 
 from worldmodels import seeding
 from worldmodels.artefacts import Field, array_headers, load_npz, save_npz
-from worldmodels.errors import EngineCrash, UserError
+from worldmodels.errors import UserError
+from worldmodels.executors import replayed_after_a_crash
 from worldmodels.random_policy import RandomPolicy
 
 
@@ -158,20 +159,11 @@ def collect_rollout(job: RolloutJob) -> RolloutResult:
             reason = f"{error}; redoing it"
     start = time.perf_counter()
     status = "redone" if reason else "collected"
-    try:
-        arrays = _play_job(job, spec)
-    except EngineCrash as error:
-        # An engine that died (killed, out of memory) is replaced, and the rollout replayed from its
-        # seeds, which gives the same file; a second crash is the user's to look into.
-        _drop_env(job.game, job.frame_resize, job.max_episode_steps)
-        try:
-            arrays = _play_job(job, spec)
-        except EngineCrash as again:
-            _drop_env(job.game, job.frame_resize, job.max_episode_steps)
-            raise UserError(f"{path}: rollout {job.rollout_id}: {again}, again after a retry with a fresh "
-                            "engine; completed rollouts are kept, rerun to resume") from again
-        crash = f"rollout {job.rollout_id}: {error}; replayed it with a fresh engine"
-        reason = f"{reason}; {crash}" if reason else crash
+    crashes: list[str] = []
+    arrays = replayed_after_a_crash(lambda: _play_job(job, spec),
+                                    lambda: _drop_env(job.game, job.frame_resize, job.max_episode_steps),
+                                    f"{path}: rollout {job.rollout_id}", crashes)
+    reason = "; ".join([reason, *crashes]) if reason else "; ".join(crashes)
     save_npz(path, arrays, job.identity | {"rollout_id": job.rollout_id})
     return RolloutResult(job.rollout_id, status, len(arrays["actions"]),
                          float(arrays["rewards"].sum()), bool(arrays["terminated"][-1]),
