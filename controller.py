@@ -165,8 +165,11 @@ def sidecars(settings: ControllerSettings) -> list[str]:
     """The reward curve and the GIFs of the final mean (in the dream and the real game; Pommerman's
     pair against SimpleAgents), named after the generation `controller.npz` records."""
     path = stage_dir(settings, STAGE) / CONTROLLER_FILE
-    generation = load_npz(path)["settings"].get("generation") if path.exists() else None
-    if generation is None:
+    try:
+        generation = load_npz(path)["settings"].get("generation") if path.exists() else None
+    except UserError:  # corrupt: the stage writes it again (`status`)
+        generation = None
+    if not isinstance(generation, int):
         return ["rewards.png"]
     gifs = ["real"] + (["dream"] if settings.in_dream else [])
     return ["rewards.png"] + [f"samples/{kind}_{generation:05d}.gif" for kind in gifs]
