@@ -40,7 +40,7 @@ from worldmodels.devices import set_threads
 from worldmodels.dream import dream_returns, first_latents
 from worldmodels.errors import UserError, report_errors
 from worldmodels.executors import Stragglers, make_executor
-from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status
+from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, stage_threads
 from worldmodels.logs import CSVLog
 from worldmodels.mdnrnn import MODEL_FILE, load_model
 from worldmodels.media import write_gif
@@ -216,7 +216,6 @@ def main(argv: list[str] | None = None) -> Path:
             raise UserError(f"{path}: not found; run {stage}.py first")
     if settings.generations is None and settings.target_cumulative_reward is None:
         raise UserError("--generations and --target_cumulative_reward are both unset: give one to stop")
-    set_threads(1 if not settings.in_dream else settings.cores)
     vae, vision_settings = load_vision(paths[0])
     model, model_settings = load_model(paths[1])
     if model_settings["z_dim"] != vision_settings["z_dim"]:
@@ -228,6 +227,7 @@ def main(argv: list[str] | None = None) -> Path:
                                               model_settings["z_dim"], model_settings["hidden_dim"],
                                               game_spec(settings.game).action_dim)
     folder = prepare_stage(settings, STAGE, inputs(settings))
+    set_threads(stage_threads(folder) if settings.in_dream else 1)  # real episodes run in the workers
     starts = first_latents(settings, model_settings["z_dim"]) if settings.in_dream else None
 
     if settings.in_dream and settings.dream_check and not (folder / dream_check.CSV).exists():

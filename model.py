@@ -40,7 +40,7 @@ from worldmodels.devices import set_threads, torch_device
 from worldmodels.dream import dream, scripted_actions
 from worldmodels.errors import UserError, report_errors
 from worldmodels.executors import make_executor
-from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, upstream_settings
+from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, stage_threads, upstream_settings
 from worldmodels.logs import CSVLog, read_log
 from worldmodels.mdnrnn import MODEL_FILE, build_model, load_model, model_loss
 from worldmodels.media import collage, upscale, write_gif, write_png
@@ -313,9 +313,9 @@ def main(argv: list[str] | None = None) -> Path:
     settings = resolve(STAGE, argv, __doc__)
     settings.z_dim, action_dim = model_dims(settings)
     device = torch_device(settings.gpu)
-    set_threads(settings.cores)
     episodes = load_episodes(settings)
     folder = prepare_stage(settings, STAGE, inputs(settings))
+    set_threads(stage_threads(folder))
     train_set, validation = split(episodes, settings.validation_fraction, settings.seed)
     described = to_dict(settings) | {"action_dim": action_dim}
 

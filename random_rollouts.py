@@ -94,7 +94,7 @@ def sidecars(settings: RolloutSettings) -> list[str]:
 def status(settings: RolloutSettings) -> Status:
     """Whether every rollout of these settings is on disk as this stage wrote it (`worldmodels.records`)."""
     settings = fill_game_defaults(settings)
-    return stage_status(settings, STAGE, {}, outputs(settings), sidecars(settings), "these rollouts")
+    return stage_status(settings, STAGE, {}, outputs(settings), sidecars(settings), "this rollout set")
 
 
 def is_complete(settings: RolloutSettings) -> bool:

@@ -34,7 +34,7 @@ from worldmodels.data import FrameStream
 from worldmodels.devices import autocast, bf16_supported, set_threads, torch_device
 from worldmodels.errors import UserError, report_errors
 from worldmodels.executors import make_executor
-from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, upstream_settings
+from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, stage_threads, upstream_settings
 from worldmodels.logs import CSVLog, read_log
 from worldmodels.media import collage, upscale, write_png
 from worldmodels.plots import plot_log
@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> Path:
     paths = rollout_files(settings)
     folder = prepare_stage(settings, STAGE, inputs(settings))
     device = torch_device(settings.gpu)
-    set_threads(settings.cores)
+    set_threads(stage_threads(folder))
 
     # 2. Train the Vision on frames shuffled across rollouts, chunk by chunk.
     train(settings, folder, paths[:settings.train_rollouts], device)

@@ -646,12 +646,15 @@ KERNELS = {
                _usage_allocation_backward, _interface_forward, _interface_backward, _lstm_backward)
 }
 
-PARALLEL = ("link_forward", "link_backward", "content_similarity", "erase_write_forward", "erase_write_backward",
+PARALLEL = ("link_backward", "content_similarity", "erase_write_forward", "erase_write_backward",
             "sparse_mix_forward", "sparse_mix_backward")
 """The kernels with a `parallel=True` build: those that pass over `[B, N, N]`, `[B, N, W]` or `[B, N,
 K]`. (The others are small. The parallel builds of the content backward, the interface's and the
 LSTM cell's kernels also gave different bits from their serial builds: LLVM vectorises their
-loops differently once `prange` outlines them.)"""
+loops differently once `prange` outlines them. So did the link forward's, from N = 32 on, when
+loaded from Numba's cache (a fresh compilation agreed): an MDN-DNC trained on 2 threads differed
+from one trained on 1, issue 18. Without it the dense model's step took 1.04x the time at B = 32,
+N = 256, against 1.21x with every kernel on the pool.)"""
 
 PARALLEL_KERNELS = {name: _compile(globals()["_" + name], parallel=True) for name in PARALLEL}
 

@@ -295,3 +295,20 @@ def test_a_rollout_of_the_wrong_schema_is_refused_before_the_vision_trains(data_
     np.savez(rollouts / "rollout_000002.npz", **(arrays | {"frames": np.array([None], object)}))
     with pytest.raises(UserError, match=r"rollout_000002.npz: key 'frames' holds Python objects"):
         vision.main(flags)
+
+
+def test_the_runner_never_starts_over_a_folder_of_another_experiment(copy):
+    (copy / "other.toml").write_text(textwrap.dedent('''\
+        description = "reads mine's rollouts, with another policy"
+        extends = "smoke/DoomTakeCover"
+        [common]
+        rollouts_from = { value = "mine", source = "test" }
+        [random_rollouts]
+        repeat_probability = { value = 0.5, source = "test" }
+        '''))
+    rollouts = sorted(p.read_bytes() for p in folder(copy, "random_rollouts").glob("rollout_*.npz"))
+    with pytest.raises(UserError, match=r"mine/random_rollouts: this rollout set was made with other settings "
+                                        r"\(--repeat_probability 0.9 there, 0.5 here\), and the folder is another "
+                                        r"experiment's \(--rollouts_from\)"):
+        run.run(str(copy / "other.toml"), ["--data_dir", str(copy / "data"), "--cores", "1"])
+    assert sorted(p.read_bytes() for p in folder(copy, "random_rollouts").glob("rollout_*.npz")) == rollouts

@@ -1,12 +1,10 @@
-"""Where tensors live: CUDA with `--gpu` when available, else the CPU with `--cores` threads."""
+"""Where tensors live: CUDA with `--gpu` when available, else the CPU with its compute threads."""
 
 from __future__ import annotations
 
 import contextlib
 
 import torch
-
-from worldmodels.executors import resolve_cores
 
 
 def torch_device(gpu: bool) -> torch.device:
@@ -17,9 +15,11 @@ def torch_device(gpu: bool) -> torch.device:
     return torch.device("cpu")
 
 
-def set_threads(cores: int) -> None:
-    """Intra-op threads for training in this process (`--cores`, 0 = all)."""
-    torch.set_num_threads(resolve_cores(cores))
+def set_threads(threads: int) -> None:
+    """The compute threads of this process: torch's intra-op threads, which the DNC's Numba kernels
+    share. A training stage takes the count its record holds (`layout.stage_threads`), so that a
+    resume computes as the run it continues did."""
+    torch.set_num_threads(threads)
 
 
 def bf16_supported(device: torch.device) -> bool:

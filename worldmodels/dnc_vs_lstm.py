@@ -43,7 +43,7 @@ from worldmodels.artefacts import atomic_write, read_json, write_json
 from worldmodels.data import Episode, episode_batch, one_hot_actions
 from worldmodels.devices import set_threads, torch_device
 from worldmodels.errors import UserError, report_errors
-from worldmodels.executors import make_executor
+from worldmodels.executors import make_executor, resolve_cores
 from worldmodels.layout import experiment_dir
 from worldmodels.mdnrnn import MODEL_FILE, load_model
 from worldmodels.plots import plot_bars
@@ -285,7 +285,7 @@ def main(argv: list[str] | None = None) -> Path:
     # 1. Settings; the two Models and how their training rollouts were played.
     settings = resolve_settings(argv)
     device = torch_device(settings.gpu)
-    set_threads(settings.cores)
+    set_threads(resolve_cores(settings.cores))
     models = load_models(model_paths(settings), device)
     inputs = records.digest_inputs(model_inputs(settings))  # what the results are of
     policy = rollout_policy(settings, models["lstm"][1])

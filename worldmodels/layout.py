@@ -22,6 +22,7 @@ from pathlib import Path
 from worldmodels import records
 from worldmodels.artefacts import read_json, remove_temporaries, write_json
 from worldmodels.errors import UserError
+from worldmodels.executors import resolve_cores
 from worldmodels.records import Inputs, Status
 from worldmodels.settings import SETTINGS, extent, identity, recorded_identity, to_dict
 
@@ -138,8 +139,19 @@ def prepare_stage(settings, stage: str, inputs: Mapping[str, Inputs] | None = No
     for sub in [folder, *[p for p in folder.rglob("*") if p.is_dir()]]:
         remove_temporaries(sub)
     write_json(recorded, to_dict(settings))
-    records.start(folder, identity(settings), extent(settings), digests, record)
+    before = records.read_record(folder, record)
+    threads = before.get("threads") if before and isinstance(before.get("threads"), int) else None
+    records.start(folder, identity(settings), extent(settings), digests, record,
+                  threads or resolve_cores(getattr(settings, "cores", 0)))
     return folder
+
+
+def stage_threads(folder: Path, record: str = records.RECORD) -> int:
+    """The compute threads of the stage in `folder`: `--cores` when it started, kept for its resumes.
+    On some CPUs a product's or a convolution's last bits depend on how many threads share it, so a
+    training resumed with another `--cores` keeps the count it started with and gives the numbers of
+    an unbroken run; only the worker processes follow `--cores`."""
+    return records.read_record(folder, record)["threads"]
 
 
 def finish_stage(folder: Path, outputs: Sequence[str], record: str = records.RECORD,

@@ -4,6 +4,7 @@ Each stage folder holds, beside its `settings.json`, a `record.json` (`test/` on
 
     {"identity": {...},                       the settings that make the outputs what they are
      "extent":   {...},                       how far it went (epochs, episodes)
+     "threads":  N,                           its compute threads, chosen when it started
      "inputs":   {LABEL: {"where": PATH, "files": N, "sha256": H}},   what the stage read
      "complete": true,                        false from the start until the outputs are written
      "outputs":  {NAME: {"sha256": H, "size": S, "mtime_ns": M}}}     the artefacts, relative names
@@ -117,13 +118,14 @@ def digest_inputs(groups: Mapping[str, Inputs]) -> dict[str, dict]:
     return digests
 
 
-def start(folder: Path, identity: Mapping, extent: Mapping, inputs: Mapping[str, dict], name: str = RECORD) -> None:
-    """Record that the stage starts (or resumes) on these settings and inputs: not complete yet. The
-    outputs recorded so far stay as a cache of their digests (an entry counts only while the file's
-    size and mtime are as recorded)."""
+def start(folder: Path, identity: Mapping, extent: Mapping, inputs: Mapping[str, dict], name: str = RECORD,
+          threads: int = 1) -> None:
+    """Record that the stage starts (or resumes) on these settings and inputs, with `threads` compute
+    threads: not complete yet. The outputs recorded so far stay as a cache of their digests (an entry
+    counts only while the file's size and mtime are as recorded)."""
     previous = read_record(folder, name)
     write_json(record_path(folder, name), {"identity": dict(identity), "extent": dict(extent),
-                                           "inputs": dict(inputs), "complete": False,
+                                           "inputs": dict(inputs), "threads": threads, "complete": False,
                                            "outputs": previous["outputs"] if previous else {}})
 
 
