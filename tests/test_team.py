@@ -67,6 +67,9 @@ def stand_ins():
     outlives the test's `monkeypatch.undo()`)."""
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(team, "load_agent_models", stand_in_models)
+        # No Vision or Model files to record as the stages' inputs (`worldmodels.records`).
+        patch.setattr(team_stages, "agent_inputs", lambda settings: {})
+        patch.setattr(test_stage, "inputs", lambda settings: {})
         yield stand_in_models("", "")
 
 
