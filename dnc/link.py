@@ -186,11 +186,16 @@ KERNEL_THREADS = "auto"
 * `"serial"`: one thread;
 * `"auto"` (the default): `"numba"` where Numba's threading layer is OpenMP, else `"pool"`.
 
-Every choice gives the same bits (tested). Measured in the model at B = 32, N = 256 (docs/dnc.md,
-"Settings that matter on this machine"), Numba's OpenMP threads took the dense step's time to
-0.88-0.97 of the pool's and the sparse step's to 0.73-0.89 (paired, in one process): the pool's
-hand-off wakes a sleeping thread at every call. Numba's `workqueue` layer was slower than both. A child forked after
-Numba's OpenMP threads started uses the pool: GNU OpenMP does not survive a fork."""
+Each choice gives the same bits on any number of threads (tested): the pool runs the serial builds
+on every part, and a parallel build runs each sample with the same machine code whichever thread
+takes it. The serial and parallel builds are separate `fastmath` compilations, which LLVM may
+vectorise differently for some CPUs (an ulp apart in a few entries); a training stage therefore
+keeps its thread count for its resumes (`worldmodels.layout.stage_threads`). Measured in the model
+at B = 32, N = 256 (docs/dnc.md, "Settings that matter on this machine"), Numba's OpenMP threads
+took the dense step's time to 0.88-0.97 of the pool's and the sparse step's to 0.73-0.89 (paired,
+in one process): the pool's hand-off wakes a sleeping thread at every call. Numba's `workqueue`
+layer was slower than both. A child forked after Numba's OpenMP threads started uses the pool: GNU
+OpenMP does not survive a fork."""
 
 SPLIT_MIN_ELEMENTS = {
     "link_forward": 1 << 20, "link_backward": 1 << 20,

@@ -244,18 +244,56 @@ def test_cuda_matches_cpu(kw):
 
 
 # -- sequence, step, truncation, batches ------------------------------------------------------
+def step_by_step(model, x):
+    """`step` over `x [T, B, X]` from the zero state: the outputs `[T, B, Y]`, the output layer's
+    inputs `[h_t ; flatten(r_t)]` `[T, B, H + R W]` and the final state."""
+    ys, features, s = [], [], None
+    for x_t in x.unbind(0):
+        y_t, s = model.step(x_t, s)
+        f_t = torch.cat([s.h, s.r.reshape(s.batch_size, -1)], dim=-1)
+        assert torch.equal(y_t, model.output(f_t))  # the same product on the same [B, F] operands
+        ys.append(y_t)
+        features.append(f_t)
+    return torch.stack(ys), torch.stack(features), s
+
+
+def assert_same_output_layer(model, got, want, features):
+    """`got` and `want` are the output layer `y = W_y f + b_y` of the same `features` `[..., F]`,
+    computed as products of different shapes: within the rounding any two summation orders allow.
+
+    `step` applies the layer to `[B, F]`, `forward` once to the whole sequence `[T B, F]`, and BLAS
+    chooses its kernel (blocking, summation order, FMA or not) by the product's shape and by the CPU:
+    on some CPUs the two differ in the last bits (by one ulp in float64 on a Xeon with AVX-512; by up
+    to 6e-17, a few ulps of `y`, on an AMD EPYC with MKL_CBWR=COMPATIBLE), on others they agree.
+    Whatever the order, a floating-point sum of the `F` products and the bias is within
+    `gamma_{F+1} (|W_y| |f| + |b_y|)` of the exact value, with `gamma_n = n u / (1 - n u)` and `u`
+    the unit roundoff (Higham, Accuracy and Stability of Numerical Algorithms, 2nd ed., §3.1; it
+    holds for any order, with or without FMA), so two of them are within twice that: for `F = 26`
+    in float64 `6.0e-15` times the terms' absolute sum, about 27 ulps of that sum (here 6e-16 to
+    1.7e-15). It covers nothing but this one product's rounding: the callers compare every input
+    to it (the states) bit for bit."""
+    n = features.shape[-1] + 1
+    u = torch.finfo(features.dtype).eps / 2
+    gamma = n * u / (1 - n * u)
+    weight, bias = model.output.weight.detach(), model.output.bias.detach()
+    with torch.no_grad():
+        bound = 2 * gamma * (features.abs() @ weight.abs().t() + bias.abs())
+        diff = (got - want).abs()
+    assert (diff <= bound).all(), (diff.max().item(), bound.min().item())
+
+
 @pytest.mark.parametrize("kw", all_variants())
-def test_step_gives_exactly_the_sequence_output(kw):
+def test_step_gives_exactly_the_sequence_states_and_its_outputs(kw):
+    """`step` runs the sequence's computation: the states after each step are `forward`'s bit for
+    bit; the outputs differ at most by the rounding of the output product, which `forward` takes
+    once for the whole sequence (`assert_same_output_layer`)."""
     model = make(**kw)
     x = inputs(6, 2)
     y_seq, s_seq = model(x)
-    s = None
-    for t in range(6):
-        y_t, s = model.step(x[t], s)
-        assert torch.equal(y_t, y_seq[t])
+    y_steps, features, s = step_by_step(model, x)
     for a, b in zip(s, s_seq, strict=True):
         assert torch.equal(a, b)
-
+    assert_same_output_layer(model, y_steps, y_seq, features)
 
 
 def test_steps_without_autograd_see_every_change_of_the_controller_weights():
@@ -281,10 +319,13 @@ def test_steps_without_autograd_see_every_change_of_the_controller_weights():
 def test_chunked_tbptt_equals_whole_sequence_forward(kw):
     model = make(**kw)
     x = inputs(9, 2)
-    y_all, _ = model(x)
+    y_all, s_all = model(x)
     y1, s = model(x[:4])
-    y2, _ = model(x[4:], s.detach())
-    assert torch.equal(torch.cat([y1, y2]), y_all)
+    y2, s = model(x[4:], s.detach())
+    for a, b in zip(s, s_all, strict=True):  # the same steps on the same values
+        assert torch.equal(a, b)
+    # the output layer runs on [4 B, F] and [5 B, F] against [9 B, F]: see assert_same_output_layer
+    assert_same_output_layer(model, torch.cat([y1, y2]), y_all, step_by_step(model, x)[1])
 
 
 @pytest.mark.parametrize("kw", all_variants())
@@ -473,12 +514,34 @@ def test_in_place_steps_refuse_autograd():
         model.step(inputs(1, 2)[0], None, in_place=True)
 
 
+def assert_same_up_to_the_builds_rounding(got, want):
+    """`got` and `want` are the same model run with the kernels of `_kernels.PARALLEL` in their
+    `parallel=True` builds and in their serial builds: equal up to a few roundings.
+
+    The two builds are separate LLVM compilations of one source under `fastmath`, which lets LLVM
+    vectorise and reassociate a sum (or cancel `x + y - y`) differently in each, depending on the
+    CPU it compiles for: on this AVX2 machine they write the same bits, compiled for another
+    (`NUMBA_CPU_NAME=generic`) `link_backward` wrote one ulp more or less in some entries
+    (`test_parallel_builds_split_the_batch_exactly_and_agree_with_the_serial_builds` in
+    tests/test_dnc_addressing.py). Measured: one ulp up or down at random in every output of every
+    parallel kernel call moved the outputs and the gradients of this test's runs (5 steps, forward
+    and backward) by at most 1.1 eps times the largest entry of each array, so 16 eps of it leaves
+    room for a few such ulps per call and is still a few ulps of each array's scale."""
+    for a, b in zip(got, want, strict=True):
+        scale = b.abs().max().item()
+        torch.testing.assert_close(a, b, rtol=0, atol=16 * torch.finfo(b.dtype).eps * scale)
+
+
 @pytest.mark.parametrize("mode", ["pool", "numba"])
 @pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])
-def test_kernels_on_two_threads_give_exactly_the_serial_values(kw, mode, monkeypatch):
+def test_kernels_on_two_threads_give_the_values_of_one_thread(kw, mode, monkeypatch):
     """Every kernel on two threads, split across the pool's Python threads or run by the
-    `parallel=True` builds on Numba's threads (each sample's arithmetic is the same, whichever
-    thread runs it): the outputs and gradients equal the serial run's bit for bit."""
+    `parallel=True` builds on Numba's threads: each sample's arithmetic is the same compiled code,
+    whichever thread runs it, so the outputs and gradients equal bit for bit those of the same
+    builds on one thread (the serial run for the pool, which runs the serial builds; the parallel
+    builds on one of Numba's threads for Numba). The parallel builds also give the serial run's
+    values, up to the rounding in which the two compilations may differ
+    (`assert_same_up_to_the_builds_rounding`)."""
     model, x = make(**kw), inputs(5, 3)
 
     def run():
@@ -496,19 +559,26 @@ def test_kernels_on_two_threads_give_exactly_the_serial_values(kw, mode, monkeyp
             monkeypatch.setattr(Lk, "SPLIT_MIN_ELEMENTS", dict.fromkeys(Lk._kernels.KERNELS, 0))
             monkeypatch.setattr(Lk, "_POOL", None)
             monkeypatch.setattr(Lk, "_POOL_SIZE", 0)
+            threaded = run()
         else:
             parallel = Lk._kernels.run_parallel
             monkeypatch.setattr(Lk._kernels, "run_parallel", lambda name, *a: (ran.append(name), parallel(name, *a)))
-        threaded = run()
+            threaded = run()
+            monkeypatch.setattr(Lk._kernels, "run_parallel", lambda name, n, *a: parallel(name, 1, *a))
+            one_thread = run()  # the same parallel builds, on one of Numba's threads
     finally:
         torch.set_num_threads(threads)
     if mode == "pool":
         assert Lk._POOL is not None  # the pool did run parts
+        for a, b in zip(threaded, serial, strict=True):
+            assert torch.equal(a, b)
     else:  # every parallel build the model calls ran
         link = ["sparse_mix_forward", "sparse_mix_backward"] if kw else ["link_forward", "link_backward"]
-        assert set(ran) == {"content_similarity", "erase_write_forward", "erase_write_backward", *link}
-    for a, b in zip(threaded, serial, strict=True):
-        assert torch.equal(a, b)
+        called = {"content_similarity", "erase_write_forward", "erase_write_backward", *link}
+        assert set(ran) == called & set(Lk._kernels.PARALLEL) and ran
+        for a, b in zip(threaded, one_thread, strict=True):
+            assert torch.equal(a, b)
+        assert_same_up_to_the_builds_rounding(threaded, serial)
 
 
 def test_bad_kernel_threads_setting_is_refused(monkeypatch):
@@ -526,9 +596,10 @@ def test_bad_kernel_threads_setting_is_refused(monkeypatch):
 def test_a_child_forked_after_numba_threads_ran_uses_the_pool():
     """GNU OpenMP does not survive a fork: a child forked after the parent's Numba threads ran
     must not start them again (Numba terminates it: "fork() called from a process already using
-    GNU OpenMP"). It uses the pool and gets the parent's values. (torch's own OpenMP threads do
-    not survive a fork either, so the child's torch runs on one thread; only the kernels are
-    told of two.)"""
+    GNU OpenMP"). It uses the pool and gets the values the parent gets with the same arithmetic
+    (torch's own OpenMP threads do not survive a fork either, so the child's torch runs on one
+    thread, and only the kernels are told of two: the parent's reference is its run on one thread,
+    with the kernels' serial builds, which the pool runs on parts of the batch)."""
     if Lk._kernels.threading_layer() != "omp":
         pytest.skip(f"Numba's threading layer here is {Lk._kernels.threading_layer()}, not OpenMP")
     code = textwrap.dedent("""
@@ -540,8 +611,14 @@ def test_a_child_forked_after_numba_threads_ran_uses_the_pool():
         def run():
             y, _ = model(x)
             return torch.autograd.grad(y.pow(2).sum(), list(model.parameters()))[0]
-        parent = run()
+        run()
         assert Lk.kernel_threading() == "numba" and Lk._NUMBA_STARTED
+        # what the child computes: torch on one thread, the kernels' serial builds (its pool runs
+        # them on parts of the batch; the parallel builds, a separate compilation, may differ in
+        # the last bits on some CPUs)
+        torch.set_num_threads(1)
+        parent = run()
+        torch.set_num_threads(2)
         r, w = os.pipe()
         pid = os.fork()
         if pid == 0:

@@ -309,17 +309,35 @@ def _kernel_arguments(name, rng, dtype):
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("name", Lk._kernels.PARALLEL)
-def test_parallel_builds_give_the_serial_builds_bits(name, dtype):
-    """The `parallel=True` build of each kernel in `_kernels.PARALLEL`, on two of Numba's threads,
-    writes exactly what its serial build writes (so results do not depend on the thread count)."""
+def test_parallel_builds_split_the_batch_exactly_and_agree_with_the_serial_builds(name, dtype):
+    """The `parallel=True` build of each kernel in `_kernels.PARALLEL` writes on two of Numba's
+    threads exactly what it writes on one (each sample runs the same compiled code, whichever
+    thread takes it, so its results do not depend on the thread count), and what the serial build
+    writes up to the last bits.
+
+    The two builds are separate LLVM compilations of one source under `fastmath`, which lets LLVM
+    vectorise and reassociate a sum (or cancel `x + y - y`) differently in each, depending on the
+    CPU it compiles for: on this AVX2 machine every kernel's two builds write the same bits, but
+    compiled with `NUMBA_CPU_NAME=generic` (SSE2 only) `link_backward`'s `grad_w` and `grad_p`
+    differed by one ulp in a few entries (at most 0.85 eps of the array's largest entry). Another
+    order of a sum changes a result by a few roundings of its partial sums, which with these
+    inputs (in [0, 1), sums of a few dozen terms, little cancellation) are of the size of the
+    array's entries: 8 eps of its largest entry, a few ulps of the array's scale, leaves room for
+    several."""
     serial = _kernel_arguments(name, np.random.default_rng(3), dtype)
+    one_thread = _kernel_arguments(name, np.random.default_rng(3), dtype)
     threaded = _kernel_arguments(name, np.random.default_rng(3), dtype)
     Lk._kernels.KERNELS[name](*serial)
+    Lk._kernels.run_parallel(name, 1, *one_thread)
     Lk._kernels.run_parallel(name, 2, *threaded)
-    outputs = [(a, c) for a, c in zip(serial, threaded, strict=True) if isinstance(a, np.ndarray)]
-    assert any(a.any() for a, _ in outputs)
-    for a, c in outputs:
-        assert np.array_equal(a, c)
+    outputs = [(a, b, c) for a, b, c in zip(serial, one_thread, threaded, strict=True) if isinstance(a, np.ndarray)]
+    assert any(a.any() for a, _, _ in outputs)
+    for a, b, c in outputs:
+        assert np.array_equal(c, b)
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(c, a, rtol=0, atol=8 * np.finfo(dtype).eps * np.abs(a).max())
+        else:
+            assert np.array_equal(c, a)
 
 
 def test_link_rows_and_columns_sum_to_at_most_one_with_zero_diagonal(g):

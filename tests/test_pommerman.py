@@ -22,16 +22,14 @@ from envs.pommerman.engine import (
 )
 from envs.pommerman.replay import first_difference, read_traces
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-TRACES = SHARED / "pommerman" / "traces" / "dev_traces.jsonl.gz"
+# the original's recorded games, kept with the tests (tests/data/README.md)
+TRACES = Path(__file__).resolve().parent / "data" / "pommerman" / "dev_traces.jsonl.gz"
 STOP, UP, DOWN, LEFT, RIGHT, BOMB = range(6)
 P, R, W, B, F = Item.Passage, Item.Rigid, Item.Wood, Item.Bomb, Item.Flames
 
 
 @pytest.fixture(scope="module")
 def traces():
-    if not TRACES.exists():
-        pytest.skip(f"recorded traces not found at {TRACES} (shared/ must sit beside the repo)")
     return read_traces(str(TRACES))
 
 

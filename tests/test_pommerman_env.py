@@ -25,8 +25,8 @@ from envs.pommerman.__main__ import play
 from envs.pommerman.render import render_ansi, render_rgb
 
 AGENTS = ["agent_0", "agent_1", "agent_2", "agent_3"]
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-TRACES = SHARED / "pommerman" / "traces" / "dev_traces.jsonl.gz"
+# the original's recorded games, kept with the tests (tests/data/README.md)
+TRACES = Path(__file__).resolve().parent / "data" / "pommerman" / "dev_traces.jsonl.gz"
 
 
 def pettingzoo_tests():
@@ -161,8 +161,6 @@ def test_numpy_actions_are_accepted_and_missing_living_agents_are_not():
 
 
 def test_legacy_board_generator_gives_the_original_board():
-    if not TRACES.exists():
-        pytest.skip(f"recorded traces not found at {TRACES}")
     from envs.pommerman.replay import read_traces
 
     trace = next(t for t in read_traces(str(TRACES)) if t["meta"]["mode"] == "game")
@@ -275,8 +273,6 @@ def test_frame_fields_and_order():
 # ---- the env against the traces, and invariants under play ------------------------------------
 
 def test_env_replays_traces_through_step():
-    if not TRACES.exists():
-        pytest.skip(f"recorded traces not found at {TRACES}")
     from envs.pommerman import observation_sha
     from envs.pommerman.replay import read_traces
 

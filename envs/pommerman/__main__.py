@@ -1,7 +1,7 @@
 """Watch a game, or check the engine against recorded traces.
 
     python -m envs.pommerman play --agents simple,random,simple,random --gif out.gif
-    python -m envs.pommerman check ../shared/pommerman/traces/dev_traces.jsonl.gz
+    python -m envs.pommerman check tests/data/pommerman/dev_traces.jsonl.gz
 
 ``play`` prints the result (and writes a GIF when ``--gif`` is given); ``check`` prints the
 first difference of every trace that does not replay exactly.

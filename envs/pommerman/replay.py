@@ -1,4 +1,4 @@
-"""Replaying the recorded games of the original (``shared/pommerman/traces``, TRACES.md).
+"""Replaying the recorded games of the original (``tests/data/pommerman/``, format in ``tests/data/README.md``).
 
 ``first_difference(trace)`` replays one trace through the engine (and its SimpleAgents) and
 names the first thing that differs, by trace seed, step and field; ``None`` means it replays
