@@ -21,6 +21,7 @@ import vision
 from tests.conftest import assert_same_arrays, interrupted_then_resumed
 from worldmodels.artefacts import load_npz
 from worldmodels.layout import prepare_stage, stage_dir, stage_threads
+from worldmodels.logs import read_log
 from worldmodels.settings import resolve
 
 SMOKE = ["--tag", "smoke/DoomTakeCover"]
@@ -62,13 +63,18 @@ def test_a_training_resumed_with_other_cores_gives_the_unbroken_runs_artefacts(r
         cores = iter(["2", "1"])
         return lambda: main([*flags, *extra, "--cores", next(cores)])
 
-    # Ctrl-C on two cores, after a snapshot (the Vision's fourth batch, the Model's first epoch); resumed on one.
-    interrupted_then_resumed(monkeypatch, vision, "vae_loss", 6, on_two_then_one(vision.main))
-    interrupted_then_resumed(monkeypatch, model, "model_loss", 9, on_two_then_one(model.main))
+    # Ctrl-C on two cores as a snapshot is written (the Vision's second, the Model's first), after the
+    # log's row for it: resumed on one core from the snapshot before, which logs that row again.
+    interrupted_then_resumed(monkeypatch, vision, "save_snapshot", 2, on_two_then_one(vision.main))
+    interrupted_then_resumed(monkeypatch, model, "save_snapshot", 1, on_two_then_one(model.main))
     for stage, name in (("vision", "vision.npz"), ("model", "model.npz")):
         settings = resolve(stage, [*flags, "--cores", "1"])
         assert stage_threads(stage_dir(settings, stage)) == 2
         assert_same_arrays(load_npz(stage_dir(resolve(stage, [*SMOKE, "--data_dir", str(whole)]), stage) / name),
                            load_npz(stage_dir(settings, stage) / name))
+    for stage, column in (("vision", "iteration"), ("model", "epoch")):  # each logged once, as unbroken
+        logged = [row[column] for row in read_log(stage_dir(resolve(stage, flags), stage) / "log.csv")]
+        assert logged == [row[column] for row in read_log(stage_dir(resolve(stage, [*SMOKE, "--data_dir", str(whole)]),
+                                                                    stage) / "log.csv")]
     for path in sorted((stage_dir(resolve("vision", flags), "vision") / "latents").glob("*.npz")):
         assert np.array_equal(load_npz(path)["mu"], load_npz(whole / path.relative_to(broken))["mu"])
