@@ -280,3 +280,15 @@ def test_tags_command_lists_and_shows():
     bad = subprocess.run([sys.executable, "-m", "worldmodels.tags", "nope"], cwd=ROOT, capture_output=True,
                          text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--tag nope: unknown tag" in bad.stderr
+
+
+def test_a_closed_output_pipe_ends_the_listing_quietly():
+    import subprocess
+    import sys
+
+    listing = subprocess.Popen([sys.executable, "-m", "worldmodels.tags"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, cwd=str(ROOT))
+    assert listing.stdout.readline()  # the first line, then the reader leaves (`| head -1`)
+    listing.stdout.close()
+    assert "Traceback" not in listing.stderr.read().decode()
+    assert listing.wait() in (1, -13)  # quiet exit 1, or SIGPIPE on a line already buffered

@@ -43,6 +43,11 @@ def report_errors(main: F) -> F:
             print("\ninterrupted: completed artefacts are kept; rerun the same command to resume",
                   file=sys.stderr)
             _exit_now(EXIT_INTERRUPTED)
+        except BrokenPipeError:  # the output's reader left (`| head`): stop quietly, as a shell tool does
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+            sys.exit(1)
 
     return wrapper  # type: ignore[return-value]
 
