@@ -266,8 +266,8 @@ def test_help_documents_every_flag_with_default_and_source():
     for f in dataclasses.fields(RolloutSettings):
         assert f"--{f.name}" in out
     flat = " ".join(out.split())  # argparse wraps lines
-    assert "number of rollouts (episodes) to collect (default: 10000; thesis 3.1.1)" in flat
-    assert "(default: 0.9; thesis 3.1.1, Algorithm 1)" in flat
+    assert "number of rollouts (episodes) to collect (default: 10000; thesis 3.1.1; valid: >= 1)" in flat
+    assert "(default: 0.9; thesis 3.1.1, Algorithm 1; valid: >= 0.0, <= 1.0)" in flat  # the valid range
 
 
 def test_tags_command_lists_and_shows():

@@ -345,7 +345,9 @@ def build_parser(cls, description: str) -> argparse.ArgumentParser:
         meta = f.metadata
         default = f.default
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-        help_text = f"{meta['help']} (default: {shown}; {meta['source']})"
+        bounds = [f"{sign} {meta[key]}" for key, sign, _ in _BOUNDS if meta[key] is not None]
+        help_text = f"{meta['help']} (default: {shown}; {meta['source']}" + \
+            (f"; valid: {', '.join(bounds)}" if bounds else "") + ")"
         flag = f"--{f.name}"
         annotation = annotations[f.name]
         base, _ = _split_optional(annotation)
