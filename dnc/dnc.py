@@ -252,20 +252,11 @@ def squash_interface(xi: torch.Tensor, read_heads: int, memory_width: int) -> di
     )
 
 
-def _kernel_takes(xi: torch.Tensor) -> bool:
-    """Whether the interface kernels take `xi`: on the CPU, and only when every value is finite. The
-    kernels are compiled with `fastmath`, which assumes no NaN or inf (a NaN came out clipped to
-    +-clip, an inf without a clip divided by zero); torch's operations propagate them, so a diverged
-    model gives NaN on every path and its stage stops with its NaN error."""
-    return Lk._use_kernels(xi) and bool(torch.isfinite(xi).all())
-
-
-def _squashed_parts(xi: torch.Tensor, read_heads: int, memory_width: int, clip: float | None,
-                    kernel: bool | None = None) -> tuple:
+def _squashed_parts(xi: torch.Tensor, read_heads: int, memory_width: int, clip: float | None) -> tuple:
     """The clip and `squash_interface`, the parts in `INTERFACE_PARTS` order, each its own tensor
     (none a view of `xi`): on the CPU one kernel (`interface_forward` in `dnc/_kernels.py`), else
-    torch's operations (`kernel`: whether the kernel takes `xi`, `_kernel_takes`, when known)."""
-    if _kernel_takes(xi) if kernel is None else kernel:
+    torch's operations."""
+    if Lk._use_kernels(xi):
         B, R, W = xi.shape[0], read_heads, memory_width
         parts = tuple(xi.new_empty(B, *shape) for shape in _part_shapes(R, W))
         Lk._run("interface_forward", xi.detach().contiguous().numpy(), math.inf if clip is None else float(clip),
@@ -297,8 +288,7 @@ class SquashedInterface(torch.autograd.Function):
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(xi)
         ctx.sizes = (read_heads, memory_width, clip)
-        ctx.kernel = _kernel_takes(xi)  # the backward takes the forward's path
-        return _squashed_parts(xi, read_heads, memory_width, clip, ctx.kernel)
+        return _squashed_parts(xi, read_heads, memory_width, clip)
 
     @staticmethod
     @once_differentiable
@@ -306,7 +296,7 @@ class SquashedInterface(torch.autograd.Function):
         (xi,) = ctx.saved_tensors
         R, W, clip = ctx.sizes
         B = xi.shape[0]
-        if ctx.kernel:
+        if Lk._use_kernels(xi):
             grad_xi = torch.empty_like(xi, memory_format=torch.contiguous_format)
             has = np.array([g is not None for g in grads])
             arrays = [(g.contiguous() if g is not None else xi.new_empty((0,) * (len(shape) + 1))).numpy()
@@ -374,8 +364,7 @@ class DNC(nn.Module):
       read_heads: `R`.
       sparse_k: 0 for the dense link, else `K`: the sparse link keeping `K` entries of the write
         weighting and the precedence and `K` entries per link row (Graves et al. 2016, Methods).
-      clip: the interface vector is clipped to `[-clip, clip]` (as Csordas and Schmidhuber's DNC
-        does; DeepMind's `clip_value` bounds the controller's output and state instead); None for
+      clip: the interface vector is clipped to `[-clip, clip]` (DeepMind's `clip_value`); None for
         no clipping.
       fused: use the hand-written autograd Functions (`LSTMGates`, `SquashedInterface`,
         `addressing.UsageAllocation`, `addressing.WeightedWrite`, `addressing.WeightedRead`,

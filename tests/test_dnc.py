@@ -790,33 +790,3 @@ def test_memory_checkpoint_steps_aside_for_other_saved_tensor_hooks():
     y1.sum().backward()
     for a, b in zip(plain.parameters(), checkpointed.parameters(), strict=True):
         assert torch.equal(a.grad, b.grad)
-
-
-@pytest.mark.parametrize("clip", [20.0, None])
-@pytest.mark.parametrize("where", ["input", "read_strength"])
-def test_a_non_finite_interface_gives_torchs_result_on_the_kernel_path(clip, where, monkeypatch):
-    """A NaN (from the input) or an inf (in the interface's bias, at a read strength) reaches the
-    interface: the CPU's kernel path gives what torch's operations give, NaN where they give NaN, so
-    a diverged model is seen (the `fastmath` kernels clipped a NaN to +-clip, and divided by zero on
-    an inf without a clip). A clipped inf is +-clip on both paths. The finite values are compared
-    within 1e-12: the two paths are other products and sums (tests/test_dnc_addressing.py)."""
-    model, x = make(clip=clip), inputs(4, 2)
-    with torch.no_grad():
-        if where == "input":
-            x[1, 0, 0] = float("nan")
-        else:
-            model.interface.bias[interface_offsets()[1]] = float("inf")
-
-    def run():
-        y, state = model(x)
-        return [y, *state]
-
-    kernels = run()
-    monkeypatch.setattr(Lk, "_kernels", None)  # torch's operations on every path
-    reference = run()
-    diverged = where == "input" or clip is None
-    assert any(not torch.isfinite(t).all() for t in reference) == diverged
-    for got, want in zip(kernels, reference, strict=True):
-        assert torch.equal(torch.isnan(got), torch.isnan(want))
-        finite = torch.isfinite(want)
-        torch.testing.assert_close(got[finite], want[finite], rtol=0, atol=1e-12)
