@@ -364,7 +364,8 @@ class DNC(nn.Module):
       read_heads: `R`.
       sparse_k: 0 for the dense link, else `K`: the sparse link keeping `K` entries of the write
         weighting and the precedence and `K` entries per link row (Graves et al. 2016, Methods).
-      clip: the interface vector is clipped to `[-clip, clip]` (DeepMind's `clip_value`); None for
+      clip: the interface vector is clipped to `[-clip, clip]` (as Csordas and Schmidhuber's DNC
+        does; DeepMind's `clip_value` bounds the controller's output and state instead); None for
         no clipping.
       fused: use the hand-written autograd Functions (`LSTMGates`, `SquashedInterface`,
         `addressing.UsageAllocation`, `addressing.WeightedWrite`, `addressing.WeightedRead`,
