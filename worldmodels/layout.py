@@ -129,8 +129,7 @@ def prepare_stage(settings, stage: str, inputs: Mapping[str, Inputs] | None = No
         before = records.read_record(folder, record)
         if before is not None and resumable:
             changed = records.changed_inputs(before["inputs"], digests)
-            fewer = [key for key, value in extent(settings).items() if before.get("extent", {}).get(key, value) > value]
-            if changed or fewer:
+            if changed or records.went_further(before.get("extent", {}), extent(settings)):
                 why = (f"{' and '.join(changed)} changed since it started" if changed else
                        f"it went further ({', '.join(records.differences(before['extent'], extent(settings)))})")
                 raise UserError(f"{folder}: {why}; pass --no_resume to start over or --experiment_name to use "
@@ -139,10 +138,8 @@ def prepare_stage(settings, stage: str, inputs: Mapping[str, Inputs] | None = No
     for sub in [folder, *[p for p in folder.rglob("*") if p.is_dir()]]:
         remove_temporaries(sub)
     write_json(recorded, to_dict(settings))
-    before = records.read_record(folder, record)
-    threads = before.get("threads") if before and isinstance(before.get("threads"), int) else None
     records.start(folder, identity(settings), extent(settings), digests, record,
-                  threads or resolve_cores(getattr(settings, "cores", 0)))
+                  resolve_cores(getattr(settings, "cores", 0)))
     return folder
 
 

@@ -120,10 +120,13 @@ def digest_inputs(groups: Mapping[str, Inputs]) -> dict[str, dict]:
 
 def start(folder: Path, identity: Mapping, extent: Mapping, inputs: Mapping[str, dict], name: str = RECORD,
           threads: int = 1) -> None:
-    """Record that the stage starts (or resumes) on these settings and inputs, with `threads` compute
-    threads: not complete yet. The outputs recorded so far stay as a cache of their digests (an entry
-    counts only while the file's size and mtime are as recorded)."""
+    """Record that the stage starts (or resumes) on these settings and inputs: not complete yet. A
+    resume keeps the compute threads the stage started with; a new record takes `threads`. The
+    outputs recorded so far stay as a cache of their digests (an entry counts only while the file's
+    size and mtime are as recorded)."""
     previous = read_record(folder, name)
+    if previous is not None and isinstance(previous.get("threads"), int):
+        threads = previous["threads"]
     write_json(record_path(folder, name), {"identity": dict(identity), "extent": dict(extent),
                                            "inputs": dict(inputs), "threads": threads, "complete": False,
                                            "outputs": previous["outputs"] if previous else {}})
@@ -159,6 +162,11 @@ def changed_inputs(recorded: Mapping, current: Mapping[str, dict]) -> list[str]:
             != {k: v for k, v in digest.items() if k != "where"}]
 
 
+def went_further(recorded: Mapping, extent: Mapping) -> bool:
+    """Whether the recorded extent passed the requested one somewhere (more epochs than asked for)."""
+    return any(recorded.get(key, value) > value for key, value in extent.items())
+
+
 def status(folder: Path, identity: Mapping, extent: Mapping, inputs: Mapping[str, dict], outputs: Sequence[str],
            sidecars: Sequence[str] = (), what: str = "this stage", name: str = RECORD) -> Status:
     """Whether the stage in `folder` is complete for `identity`, `extent` and `inputs` with these outputs.
@@ -177,8 +185,7 @@ def status(folder: Path, identity: Mapping, extent: Mapping, inputs: Mapping[str
     if changed:
         return Status(False, f"{' and '.join(changed)} changed since {what} was made", stale=True)
     recorded_extent = record.get("extent", {})
-    fewer = [key for key, value in extent.items() if recorded_extent.get(key, value) > value]
-    if fewer:
+    if went_further(recorded_extent, extent):
         return Status(False, f"{what} went further ({', '.join(differences(recorded_extent, extent))})",
                       stale=True)
     if differences(recorded_extent, extent):
