@@ -45,8 +45,8 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from dnc import DNC  # noqa: E402
-from dnc import link as Lk  # noqa: E402
-from dnc.perf import count_saved, tune_allocator  # noqa: E402
+from dnc.fast import threads as fast_threads  # noqa: E402
+from dnc.fast.perf import count_saved, tune_allocator  # noqa: E402
 
 EPS = 1e-6
 
@@ -115,13 +115,13 @@ def measure_group(configs, B, T, X, repeats, device, timed=True):
     x = torch.randn(T, B, X, device=device, generator=None)
 
     def one_pass(model, forward, *kernel_threads):
-        default = Lk.KERNEL_THREADS
-        Lk.KERNEL_THREADS = kernel_threads[0] if kernel_threads else default
+        default = fast_threads.KERNEL_THREADS
+        fast_threads.KERNEL_THREADS = kernel_threads[0] if kernel_threads else default
         try:
             y = forward(model, x)
             y.sum().backward()
         finally:
-            Lk.KERNEL_THREADS = default
+            fast_threads.KERNEL_THREADS = default
         if device.type == "cuda":
             torch.cuda.synchronize()
         model.zero_grad(set_to_none=True)
@@ -180,7 +180,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     timed = not a.memory_only
     torch.set_num_threads(a.threads)
-    Lk.KERNEL_THREADS = a.kernel_threads
+    fast_threads.KERNEL_THREADS = a.kernel_threads
     tuned = False if a.no_tune_allocator else tune_allocator()
     device = torch.device("cuda" if a.gpu and torch.cuda.is_available() else "cpu")
     repeats = a.repeats if a.repeats is not None else 3 if a.quick else 5
@@ -192,7 +192,7 @@ def main(argv=None) -> int:
           + (f"{repeats} interleaved rounds" if timed else "saved bytes only, nothing timed"))
     print(f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} at start, "
           f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT')}, kernels' threads: {a.kernel_threads} -> "
-          f"{Lk.kernel_threading() if device.type == 'cpu' and Lk._kernels is not None else 'none'}")
+          f"{fast_threads.kernel_threading() if device.type == 'cpu' and fast_threads.kernels is not None else 'none'}")
 
     def build(N, **kw):
         torch.manual_seed(0)
@@ -210,7 +210,8 @@ def main(argv=None) -> int:
     batches = [32] if a.quick else [1, 32]
     S = a.memory_checkpoint
     # the kernels on Numba's threads against the pool of Python threads, where both can run
-    against_pool = device.type == "cpu" and Lk._kernels is not None and Lk.kernel_threading() == "numba"
+    against_pool = (device.type == "cpu" and fast_threads.kernels is not None
+                    and fast_threads.kernel_threading() == "numba")
     for B in batches:  # each group's passes interleaved; the first of a group is its baseline
         rows += measure_group([
             ("N=256 reference (autograd)", build(256), reference_forward),

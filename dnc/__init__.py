@@ -5,10 +5,14 @@
     y, state = model(x)            # x [T, B, 8] -> y [T, B, 8]; time-major like nn.LSTM
     y, state = model(x2, state.detach())   # truncated BPTT
 
-See docs/dnc.md.
+Two layers: the reference (`dnc.dnc.DNC.reference_step`, `dnc.addressing`, `dnc.link`,
+`dnc.interface`, `dnc.state`: the equations of docs/dnc.md in plain torch) and the fast layer
+(`dnc.fast`: the same values by fused autograd Functions and Numba kernels), chosen once when a
+`DNC` is built (`fused=True`, the default, is the fast one). See docs/dnc.md.
 """
 
 from .addressing import EPSILON
-from .dnc import DNC, DNCState
+from .dnc import DNC
+from .state import DNCState
 
 __all__ = ["DNC", "DNCState", "EPSILON"]

@@ -27,8 +27,10 @@ The tasks:
 from __future__ import annotations
 
 import argparse
+import ast
 import csv
 import dataclasses
+import inspect
 import io
 import json
 import os
@@ -41,8 +43,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from .dnc import DNC
+from .fast.perf import tune_allocator, with_openmp_spincount
 
 TASKS = ("copy", "addition", "sort")
 MODELS = ("dnc", "lstm")
@@ -163,9 +167,6 @@ def parse_args(argv=None) -> tuple[Settings, argparse.Namespace]:
 
 def _field_docs() -> dict[str, str]:
     """The docstring under each Settings field, for --help."""
-    import ast
-    import inspect
-
     tree = ast.parse(inspect.getsource(Settings))
     body = tree.body[0].body
     docs = {}
@@ -269,13 +270,8 @@ def run_model(model: nn.Module, x: torch.Tensor, memory_slots: int | None = None
 # Snapshots (atomic .npz, never pickle)
 # ---------------------------------------------------------------------------------------------
 def _atomic_npz(path: Path, arrays: dict, settings: dict) -> None:
-    try:
-        from worldmodels.artefacts import save_npz
-    except ImportError:  # dnc/ also works on its own
-        save_npz = None
-    if save_npz is not None:
-        save_npz(path, arrays, settings)
-        return
+    """Write `arrays` and the `settings` (JSON) to `path` atomically: a temporary file, then a rename
+    (dnc/ stands on its own: it imports nothing of the World Models library)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
@@ -339,8 +335,6 @@ class SettingsMismatch(Exception):
 # ---------------------------------------------------------------------------------------------
 def train(s: Settings, out_dir: Path, device: torch.device, resume: bool = True, progress: bool = True):
     """Train one model on one task; resumes from `out_dir/snapshot.npz`. Returns the model."""
-    from tqdm import tqdm
-
     torch.manual_seed(s.seed)  # parameter initialisation
     model = make_model(s).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=s.learning_rate)
@@ -390,7 +384,7 @@ def write_log(path: Path, log: list) -> None:
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # lazy: matplotlib is slow to import and only the plots need it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -514,8 +508,6 @@ def quick_learning_check(iterations: int = 300, seed: int = 0) -> dict:
 # ---------------------------------------------------------------------------------------------
 def main(argv=None) -> int:
     s, a = parse_args(argv)
-    from .perf import tune_allocator
-
     tune_allocator()
     if a.cores:
         torch.set_num_threads(a.cores)
@@ -537,7 +529,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from .perf import with_openmp_spincount
-
     with_openmp_spincount()
     sys.exit(main())

@@ -16,6 +16,7 @@ import torch
 
 from dnc import DNC, DNCState
 from dnc import link as Lk
+from dnc.fast import threads as fast_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,10 +56,10 @@ def test_lstm_gates_equal_lstm_cell_and_gradcheck(kernels, monkeypatch):
     `nn.LSTMCell`'s `h` and `c` and the same gradients at its parameters and inputs; with autograd
     off, the same values; and `LSTMGates` passes `gradcheck`. With the CPU kernel for its backward
     and with the torch code that CUDA runs."""
-    from dnc.dnc import LSTMGates, lstm_gates
+    from dnc.fast.controller import LSTMGates, lstm_gates
 
     if not kernels:
-        monkeypatch.setattr(Lk, "_kernels", None)
+        monkeypatch.setattr(fast_threads, "kernels", None)
 
     cell = make().controller
     g = torch.Generator().manual_seed(4)
@@ -91,10 +92,11 @@ def test_squashed_interface_matches_the_plain_split_and_gradcheck(kernels, monke
     """`SquashedInterface` (one Function: on the CPU two kernels, else the torch code that CUDA
     runs) against `squash_interface` (autograd): values, the gradient of a random functional of
     every part and of a few parts alone, and `gradcheck`."""
-    from dnc.dnc import INTERFACE_PARTS, SquashedInterface, squash_interface
+    from dnc.fast.controller import SquashedInterface
+    from dnc.interface import INTERFACE_PARTS, squash_interface
 
     if not kernels:
-        monkeypatch.setattr(Lk, "_kernels", None)
+        monkeypatch.setattr(fast_threads, "kernels", None)
 
     g = torch.Generator().manual_seed(3)
     xi = (3 * torch.randn(4, DNC(1, 1, memory_width=W, read_heads=R).interface_size, generator=g,
@@ -119,7 +121,8 @@ def test_interface_and_lstm_kernels_in_float32_and_without_autograd():
     """The float32 compilations of the interface and LSTM kernels against torch's float32
     functions, with and without the clip, and the fused interface without autograd gives the
     values it gives with autograd, bit for bit."""
-    from dnc.dnc import INTERFACE_PARTS, LSTMGates, _squashed_parts, squash_interface
+    from dnc.fast.controller import LSTMGates, squashed_parts
+    from dnc.interface import INTERFACE_PARTS, squash_interface
 
     g = torch.Generator().manual_seed(5)
     size = DNC(1, 1, memory_width=W, read_heads=R).interface_size
@@ -134,7 +137,7 @@ def test_interface_and_lstm_kernels_in_float32_and_without_autograd():
                  for parts in (_squash(xi, clip), [want[name] for name in INTERFACE_PARTS])]
         torch.testing.assert_close(grads[0], grads[1], rtol=1e-6, atol=1e-6)
         with torch.no_grad():
-            for a, b in zip(_squashed_parts(xi, R, W, clip), got, strict=True):
+            for a, b in zip(squashed_parts(xi, R, W, clip), got, strict=True):
                 assert torch.equal(a, b)
     gates = (3 * torch.randn(5, 4 * H, generator=g)).requires_grad_()
     c0 = torch.randn(5, H, generator=g).requires_grad_()
@@ -153,7 +156,7 @@ def test_interface_and_lstm_kernels_in_float32_and_without_autograd():
 
 def _squash(xi, clip):
     """`SquashedInterface` with the test's sizes."""
-    from dnc.dnc import SquashedInterface
+    from dnc.fast.controller import SquashedInterface
 
     return SquashedInterface.apply(xi, R, W, clip)
 
@@ -416,14 +419,15 @@ def test_previous_read_vectors_reach_the_controller():
 def test_keys_strengths_and_gates_receive_gradient(kw, monkeypatch):
     model = make(**kw)
     captured = []
-    original = model.split_interface
+    owner = model._stepper if model.fused else model  # the layer that splits the interface
+    original = owner.split_interface
 
     def spy(xi):
         xi.retain_grad()
         captured.append(xi)
         return original(xi)
 
-    monkeypatch.setattr(model, "split_interface", spy)
+    monkeypatch.setattr(owner, "split_interface", spy)
     y, _ = model(inputs(5, 2))
     y.pow(2).sum().backward()
     sizes = dict(read_keys=R * W, read_strengths=R, write_key=W, write_strength=1, erase=W,
@@ -489,7 +493,7 @@ def test_copy_task_learns():
 @pytest.mark.parametrize("kw", all_variants())
 def test_in_place_steps_give_the_same_values_and_reuse_the_buffers(kw, kernels, monkeypatch):
     if not kernels:
-        monkeypatch.setattr(Lk, "_kernels", None)
+        monkeypatch.setattr(fast_threads, "kernels", None)
     model = make(**kw)
     x = inputs(5, 3)
     with torch.no_grad():
@@ -504,6 +508,8 @@ def test_in_place_steps_give_the_same_values_and_reuse_the_buffers(kw, kernels, 
     torch.testing.assert_close(torch.stack(ys), y_ref, rtol=0, atol=1e-12)
     for a, b in zip(state, s_ref, strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    if not model.fused:  # in place is the fast layer's; the reference step allocates
+        return
     assert state.memory.data_ptr() == memory
     assert (state.link.data_ptr() == link) == (not model.sparse_k)  # the sparse link is rebuilt each step
 
@@ -551,38 +557,39 @@ def test_kernels_on_two_threads_give_the_values_of_one_thread(kw, mode, monkeypa
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        monkeypatch.setattr(Lk, "KERNEL_THREADS", "serial")
+        monkeypatch.setattr(fast_threads, "KERNEL_THREADS", "serial")
         serial = run()
-        monkeypatch.setattr(Lk, "KERNEL_THREADS", mode)
+        monkeypatch.setattr(fast_threads, "KERNEL_THREADS", mode)
         ran = []
         if mode == "pool":
-            monkeypatch.setattr(Lk, "SPLIT_MIN_ELEMENTS", dict.fromkeys(Lk._kernels.KERNELS, 0))
-            monkeypatch.setattr(Lk, "_POOL", None)
-            monkeypatch.setattr(Lk, "_POOL_SIZE", 0)
+            monkeypatch.setattr(fast_threads, "SPLIT_MIN_ELEMENTS", dict.fromkeys(fast_threads.kernels.KERNELS, 0))
+            monkeypatch.setattr(fast_threads, "_POOL", None)
+            monkeypatch.setattr(fast_threads, "_POOL_SIZE", 0)
             threaded = run()
         else:
-            parallel = Lk._kernels.run_parallel
-            monkeypatch.setattr(Lk._kernels, "run_parallel", lambda name, *a: (ran.append(name), parallel(name, *a)))
+            parallel = fast_threads.kernels.run_parallel
+            monkeypatch.setattr(fast_threads.kernels, "run_parallel",
+                                lambda name, *a: (ran.append(name), parallel(name, *a)))
             threaded = run()
-            monkeypatch.setattr(Lk._kernels, "run_parallel", lambda name, n, *a: parallel(name, 1, *a))
+            monkeypatch.setattr(fast_threads.kernels, "run_parallel", lambda name, n, *a: parallel(name, 1, *a))
             one_thread = run()  # the same parallel builds, on one of Numba's threads
     finally:
         torch.set_num_threads(threads)
     if mode == "pool":
-        assert Lk._POOL is not None  # the pool did run parts
+        assert fast_threads._POOL is not None  # the pool did run parts
         for a, b in zip(threaded, serial, strict=True):
             assert torch.equal(a, b)
     else:  # every parallel build the model calls ran
         link = ["sparse_mix_forward", "sparse_mix_backward"] if kw else ["link_forward", "link_backward"]
         called = {"content_similarity", "erase_write_forward", "erase_write_backward", *link}
-        assert set(ran) == called & set(Lk._kernels.PARALLEL) and ran
+        assert set(ran) == called & set(fast_threads.kernels.PARALLEL) and ran
         for a, b in zip(threaded, one_thread, strict=True):
             assert torch.equal(a, b)
         assert_same_up_to_the_builds_rounding(threaded, serial)
 
 
 def test_bad_kernel_threads_setting_is_refused(monkeypatch):
-    monkeypatch.setattr(Lk, "KERNEL_THREADS", "openmp")
+    monkeypatch.setattr(fast_threads, "KERNEL_THREADS", "openmp")
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
@@ -600,11 +607,12 @@ def test_a_child_forked_after_numba_threads_ran_uses_the_pool():
     (torch's own OpenMP threads do not survive a fork either, so the child's torch runs on one
     thread, and only the kernels are told of two: the parent's reference is its run on one thread,
     with the kernels' serial builds, which the pool runs on parts of the batch)."""
-    if Lk._kernels.threading_layer() != "omp":
-        pytest.skip(f"Numba's threading layer here is {Lk._kernels.threading_layer()}, not OpenMP")
+    if fast_threads.kernels.threading_layer() != "omp":
+        pytest.skip(f"Numba's threading layer here is {fast_threads.kernels.threading_layer()}, not OpenMP")
     code = textwrap.dedent("""
         import os, torch
-        from dnc import DNC, link as Lk
+        from dnc import DNC
+        from dnc.fast import threads as fast_threads
         torch.set_num_threads(2)
         torch.manual_seed(0)
         model, x = DNC(3, 2, 8, 16, 4, 2), torch.randn(4, 3, 3)
@@ -612,7 +620,7 @@ def test_a_child_forked_after_numba_threads_ran_uses_the_pool():
             y, _ = model(x)
             return torch.autograd.grad(y.pow(2).sum(), list(model.parameters()))[0]
         run()
-        assert Lk.kernel_threading() == "numba" and Lk._NUMBA_STARTED
+        assert fast_threads.kernel_threading() == "numba" and fast_threads._NUMBA_STARTED
         # what the child computes: torch on one thread, the kernels' serial builds (its pool runs
         # them on parts of the batch; the parallel builds, a separate compilation, may differ in
         # the last bits on some CPUs)
@@ -624,7 +632,7 @@ def test_a_child_forked_after_numba_threads_ran_uses_the_pool():
         if pid == 0:
             torch.set_num_threads(1)
             torch.get_num_threads = lambda: 2
-            ok = Lk.kernel_threading() == "pool" and torch.equal(run(), parent)
+            ok = fast_threads.kernel_threading() == "pool" and torch.equal(run(), parent)
             os.write(w, b"ok" if ok else b"bad")
             os._exit(0)
         _, status = os.waitpid(pid, 0)
@@ -643,7 +651,7 @@ def test_fused_without_kernels_equals_with_kernels(kw, monkeypatch):
     x = inputs(6, 2)
     y_k, _ = model(x)
     g_k = torch.autograd.grad(y_k.pow(2).sum(), list(model.parameters()))
-    monkeypatch.setattr(Lk, "_kernels", None)
+    monkeypatch.setattr(fast_threads, "kernels", None)
     monkeypatch.setattr(Lk, "_INT32_INDEX", False)  # CUDA's gathers and scatters get int64 indices
     y_t, _ = model(x)
     g_t = torch.autograd.grad(y_t.pow(2).sum(), list(model.parameters()))
@@ -701,7 +709,11 @@ def test_sparse_step_saves_at_most_its_budget_per_slot():
 
 
 # -- memory checkpoint --------------------------------------------------------------------------
-@pytest.mark.parametrize("kw", all_variants() + [dict(stop_usage_gradient=False)])
+def fast_variants():
+    return [kw for kw in all_variants() if kw.get("fused", True)]
+
+
+@pytest.mark.parametrize("kw", fast_variants() + [dict(stop_usage_gradient=False)])
 @pytest.mark.parametrize("every", [2, 3, 20])
 def test_memory_checkpoint_gives_exactly_the_same_values_and_gradients(kw, every):
     """The memories rebuilt in backward are those of the forward pass, so everything agrees
@@ -724,11 +736,17 @@ def test_memory_checkpoint_gives_exactly_the_same_values_and_gradients(kw, every
         assert torch.equal(a, b)
 
 
+def test_memory_checkpoint_is_refused_by_the_reference_step():
+    with pytest.raises(ValueError, match="memory_checkpoint is the fast layer's"):
+        make(memory_checkpoint=3, fused=False)
+    make(memory_checkpoint=1, fused=False)  # 0 and 1 keep every memory: nothing to refuse
+
+
 def test_memory_checkpoint_keeps_the_memory_only_every_s_steps():
     """The saved bytes fall by exactly the memories not kept, `[B, N, W]` each (all of steps 1-10
     but 4 and 8 with S = 4), and backward rebuilds each segment once."""
-    from dnc import memory_tape
-    from dnc.perf import count_saved
+    from dnc.fast import memory_tape
+    from dnc.fast.perf import count_saved
 
     T, B = 10, 2
     counts, rebuilds = [], []
@@ -762,7 +780,7 @@ def test_memory_checkpoint_is_off_without_autograd_and_rejects_bad_spacings():
     torch.testing.assert_close(y, make()(inputs(4, 2))[0].detach(), rtol=0, atol=0)
     with pytest.raises(ValueError, match="memory_checkpoint"):
         make(memory_checkpoint=-1)
-    from dnc.memory_tape import MemoryTape
+    from dnc.fast.memory_tape import MemoryTape
 
     with pytest.raises(ValueError, match="every"):
         MemoryTape(1, lambda *a: a[0], torch.zeros(1, 2, 3))
@@ -790,3 +808,39 @@ def test_memory_checkpoint_steps_aside_for_other_saved_tensor_hooks():
     y1.sum().backward()
     for a, b in zip(plain.parameters(), checkpointed.parameters(), strict=True):
         assert torch.equal(a.grad, b.grad)
+
+
+@pytest.mark.parametrize("clip", [20.0, None])
+@pytest.mark.parametrize("where", ["input", "read_strength"])
+@pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3), dict(memory_checkpoint=2)])
+def test_a_non_finite_interface_gives_the_reference_result_on_the_fast_path(clip, where, kw):
+    """A NaN (from the input) or an inf (in the interface's bias, at a read strength) reaches the
+    interface: the fast layer (whose kernels assume finite numbers) gives what the reference step
+    gives, NaN where it gives NaN, with and without autograd and in place, so a diverged model is
+    seen. A clipped inf is +-clip on both paths, and only then do the outputs stay finite."""
+    fast = make(clip=clip, **kw)
+    reference = make(clip=clip, fused=False, sparse_k=kw.get("sparse_k", 0))
+    x = inputs(4, 2)
+    with torch.no_grad():
+        if where == "input":
+            x[1, 0, 0] = float("nan")
+        else:
+            for model in (fast, reference):
+                model.interface.bias[interface_offsets()[1]] = float("inf")
+
+    def run(model, **how):
+        y, state = model(x, **how)
+        return [y, *state]
+
+    want = run(reference)
+    diverged = where == "input" or clip is None
+    assert any(not torch.isfinite(t).all() for t in want) == diverged
+    with torch.no_grad():
+        quiet, in_place = run(fast), run(fast, in_place=True)
+    got = run(fast)
+    got[0].sum().backward()  # a step taken by the reference inside a fast sequence has a backward too
+    for result in (got, quiet, in_place):
+        for a, b in zip(result, want, strict=True):
+            assert torch.equal(torch.isnan(a), torch.isnan(b))
+            finite = torch.isfinite(b)
+            torch.testing.assert_close(a[finite], b[finite], rtol=0, atol=1e-12)

@@ -12,6 +12,9 @@ import torch
 
 from dnc import addressing as A
 from dnc import link as Lk
+from dnc.fast import addressing as FA
+from dnc.fast import link as FL
+from dnc.fast import threads as fast_threads
 
 B, N, W, R = 2, 7, 5, 3
 EPS = A.EPSILON
@@ -221,7 +224,7 @@ def test_link_update_and_directional_match_loop(g, heads):
     torch.testing.assert_close(f, want_f, rtol=0, atol=1e-12)
     torch.testing.assert_close(b, want_b, rtol=0, atol=1e-12)
     # the hand-written Function gives the same values ...
-    L2, f2, b2 = Lk.dense_link(L_prev, ww, p, wr)
+    L2, f2, b2 = FL.dense_link(L_prev, ww, p, wr)
     torch.testing.assert_close(L2, want_L, rtol=0, atol=1e-12)
     torch.testing.assert_close(f2, want_f, rtol=0, atol=1e-12)
     torch.testing.assert_close(b2, want_b, rtol=0, atol=1e-12)
@@ -231,17 +234,17 @@ def test_link_update_and_directional_match_loop(g, heads):
 def test_dense_link_function_gradcheck(g, heads):
     inputs = (random_link(g), simplex(g, B, N), simplex(g, B, N, total=0.8), simplex(g, B, heads, N))
     inputs = tuple(t.requires_grad_() for t in inputs)
-    assert torch.autograd.gradcheck(Lk.dense_link, inputs)
+    assert torch.autograd.gradcheck(FL.dense_link, inputs)
     # and when only some outputs are used (None gradients)
-    assert torch.autograd.gradcheck(lambda *a: Lk.dense_link(*a)[1], inputs)
-    assert torch.autograd.gradcheck(lambda *a: Lk.dense_link(*a)[0], inputs)
+    assert torch.autograd.gradcheck(lambda *a: FL.dense_link(*a)[1], inputs)
+    assert torch.autograd.gradcheck(lambda *a: FL.dense_link(*a)[0], inputs)
     # and against the plain equations under autograd, each output's gradient alone and all together
-    weights = [randn(g, *t.shape) for t in Lk.dense_link(*inputs)]
+    weights = [randn(g, *t.shape) for t in FL.dense_link(*inputs)]
     for used in ([0], [1], [2], [0, 1, 2]):
         want = torch.autograd.grad(sum((o * weights[k]).sum() for k, o in enumerate(
             (Lk.link_update(*inputs[:3]), *Lk.directional_weights(Lk.link_update(*inputs[:3]), inputs[3])))
             if k in used), inputs, materialize_grads=True)
-        got = torch.autograd.grad(sum((o * weights[k]).sum() for k, o in enumerate(Lk.dense_link(*inputs))
+        got = torch.autograd.grad(sum((o * weights[k]).sum() for k, o in enumerate(FL.dense_link(*inputs))
                                       if k in used), inputs, materialize_grads=True)
         for a, b in zip(got, want, strict=True):
             torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
@@ -252,9 +255,9 @@ def test_dense_link_in_place_overwrites_the_link_with_the_same_values(g, heads):
     """`dense_link_` (steps without autograd) writes `L_t` into `L_{t-1}`'s own tensor and returns
     what `dense_link` returns, for fewer, exactly four and more heads than the kernels take."""
     L_prev, ww, p, wr = random_link(g), simplex(g, B, N), simplex(g, B, N, total=0.8), simplex(g, B, heads, N)
-    want = Lk.dense_link(L_prev, ww, p, wr)
+    want = FL.dense_link(L_prev, ww, p, wr)
     buffer = L_prev.clone()
-    got = Lk.dense_link_(buffer, ww, p, wr)
+    got = FL.dense_link_(buffer, ww, p, wr)
     assert got[0].data_ptr() == buffer.data_ptr()
     for a, b in zip(got, want, strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
@@ -265,15 +268,15 @@ def test_dense_link_on_two_threads_matches_the_plain_equations(g, mode, monkeypa
     """On two threads (the pool's from `SPLIT_MIN_ELEMENTS` on, the calling thread taking the first
     part, or Numba's): the same values and gradients as the plain equations."""
     b, n = 3, 16
-    monkeypatch.setattr(Lk, "KERNEL_THREADS", mode)
-    monkeypatch.setitem(Lk.SPLIT_MIN_ELEMENTS, "link_forward", b * n * n)
-    monkeypatch.setitem(Lk.SPLIT_MIN_ELEMENTS, "link_backward", b * n * n)
+    monkeypatch.setattr(fast_threads, "KERNEL_THREADS", mode)
+    monkeypatch.setitem(fast_threads.SPLIT_MIN_ELEMENTS, "link_forward", b * n * n)
+    monkeypatch.setitem(fast_threads.SPLIT_MIN_ELEMENTS, "link_backward", b * n * n)
     inputs = tuple(t.requires_grad_() for t in (random_link(g, n)[:1].expand(b, n, n).clone(), simplex(g, b, n),
                                                 simplex(g, b, n, total=0.8), simplex(g, b, 4, n)))
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        got = Lk.dense_link(*inputs)
+        got = FL.dense_link(*inputs)
         weights = [randn(g, *t.shape) for t in got]
         got_grads = torch.autograd.grad(sum((o * wt).sum() for o, wt in zip(got, weights, strict=True)), inputs)
     finally:
@@ -308,7 +311,7 @@ def _kernel_arguments(name, rng, dtype):
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-@pytest.mark.parametrize("name", Lk._kernels.PARALLEL)
+@pytest.mark.parametrize("name", fast_threads.kernels.PARALLEL)
 def test_parallel_builds_split_the_batch_exactly_and_agree_with_the_serial_builds(name, dtype):
     """The `parallel=True` build of each kernel in `_kernels.PARALLEL` writes on two of Numba's
     threads exactly what it writes on one (each sample runs the same compiled code, whichever
@@ -327,9 +330,9 @@ def test_parallel_builds_split_the_batch_exactly_and_agree_with_the_serial_build
     serial = _kernel_arguments(name, np.random.default_rng(3), dtype)
     one_thread = _kernel_arguments(name, np.random.default_rng(3), dtype)
     threaded = _kernel_arguments(name, np.random.default_rng(3), dtype)
-    Lk._kernels.KERNELS[name](*serial)
-    Lk._kernels.run_parallel(name, 1, *one_thread)
-    Lk._kernels.run_parallel(name, 2, *threaded)
+    fast_threads.kernels.KERNELS[name](*serial)
+    fast_threads.kernels.run_parallel(name, 1, *one_thread)
+    fast_threads.kernels.run_parallel(name, 2, *threaded)
     outputs = [(a, b, c) for a, b, c in zip(serial, one_thread, threaded, strict=True) if isinstance(a, np.ndarray)]
     assert any(a.any() for a, _, _ in outputs)
     for a, b, c in outputs:
@@ -375,11 +378,11 @@ def test_forward_and_backward_reads_move_along_written_order(impl):
             return Lk.directional_weights(st, wr)
     elif impl == "function":
         def update(st, ww, p):
-            L, _, _ = Lk.dense_link(torch.zeros(B, n, n) if st is None else st, ww, p, torch.zeros(B, R, n))
+            L, _, _ = FL.dense_link(torch.zeros(B, n, n) if st is None else st, ww, p, torch.zeros(B, R, n))
             return L
 
         def directions(st, wr):
-            _, f, b = Lk.dense_link(st, torch.zeros(B, n), torch.zeros(B, n), wr)  # w^w = 0 keeps L
+            _, f, b = FL.dense_link(st, torch.zeros(B, n), torch.zeros(B, n), wr)  # w^w = 0 keeps L
             return f, b
     else:
         k = 3
@@ -486,44 +489,36 @@ def test_sparse_directional_weights_gradcheck_with_a_repeated_column(g):
 def test_erase_and_write_fused_matches_and_gradcheck(g):
     M, ww, e, v = randn(g, B, N, W), simplex(g, B, N), rand(g, B, W), randn(g, B, W)
     inputs = tuple(t.requires_grad_() for t in (M, ww, e, v))
-    torch.testing.assert_close(A.fused_erase_and_write(*inputs), A.erase_and_write(*inputs), rtol=0, atol=1e-12)
-    assert torch.autograd.gradcheck(A.fused_erase_and_write, inputs)
-
-
-def test_cosine_similarity_function_matches_and_gradcheck(g):
-    M, keys = randn(g, B, N, W), randn(g, B, R, W)
-    M[0, 2] = 0.0  # an empty slot
-    inputs = (M.requires_grad_(), keys.requires_grad_())
-    torch.testing.assert_close(A.CosineSimilarity.apply(*inputs), A.cosine_similarity(*inputs), rtol=0, atol=1e-12)
-    assert torch.autograd.gradcheck(A.CosineSimilarity.apply, inputs)
+    torch.testing.assert_close(FA.erase_and_write(*inputs), A.erase_and_write(*inputs), rtol=0, atol=1e-12)
+    assert torch.autograd.gradcheck(FA.erase_and_write, inputs)
 
 
 def test_torch_fallbacks_of_the_fused_functions(g, monkeypatch):
     """Without the Numba kernels (CUDA, or no Numba) the Functions use torch code: same values and
     correct gradients."""
-    monkeypatch.setattr(Lk, "_kernels", None)
+    monkeypatch.setattr(fast_threads, "kernels", None)
     link_in = (random_link(g), simplex(g, B, N), simplex(g, B, N, total=0.8), simplex(g, B, R, N))
     link_in = tuple(t.requires_grad_() for t in link_in)
-    L, f, b = Lk.dense_link(*link_in)
+    L, f, b = FL.dense_link(*link_in)
     torch.testing.assert_close(L, loop_link(*link_in[:3]), rtol=0, atol=1e-12)
-    assert torch.autograd.gradcheck(Lk.dense_link, link_in)
+    assert torch.autograd.gradcheck(FL.dense_link, link_in)
     ew_in = tuple(t.requires_grad_() for t in (randn(g, B, N, W), simplex(g, B, N), rand(g, B, W), randn(g, B, W)))
-    torch.testing.assert_close(A.fused_erase_and_write(*ew_in), A.erase_and_write(*ew_in), rtol=0, atol=1e-12)
-    assert torch.autograd.gradcheck(A.fused_erase_and_write, ew_in)
+    torch.testing.assert_close(FA.erase_and_write(*ew_in), A.erase_and_write(*ew_in), rtol=0, atol=1e-12)
+    assert torch.autograd.gradcheck(FA.erase_and_write, ew_in)
     values = rand(g, B, N, 3).requires_grad_()
     index = torch.stack([torch.randperm(N, generator=g)[:3] for _ in range(B * N)]).view(B, N, 3)
     wr = simplex(g, B, R, N).requires_grad_()
     assert torch.autograd.gradcheck(lambda v, w: Lk.sparse_directional_weights(v, index, w), (values, wr))
     wr_in = tuple(t.requires_grad_() for t in (randn(g, B, N, W), randn(g, B, R, W), 1 + rand(g, B, R), rand(g, B, R),
                                                simplex(g, B, R, N)))
-    assert torch.autograd.gradcheck(A.WeightedRead.apply, wr_in)
+    assert torch.autograd.gradcheck(FA.WeightedRead.apply, wr_in)
     ww_in = tuple(t.requires_grad_() for t in (randn(g, B, N, W), randn(g, B, 1, W), 1 + rand(g, B, 1), rand(g, B, 1),
                                                simplex(g, B, N), rand(g, B, W), randn(g, B, W)))
-    assert torch.autograd.gradcheck(A.WeightedWrite.apply, ww_in)
+    assert torch.autograd.gradcheck(FA.WeightedWrite.apply, ww_in)
     ua_in = tuple(t.requires_grad_() for t in usage_allocation_inputs(g, N))
-    for a, b in zip(A.usage_allocation(*ua_in), usage_allocation_reference(*ua_in), strict=True):
+    for a, b in zip(FA.usage_allocation(*ua_in), usage_allocation_reference(*ua_in), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
-    assert torch.autograd.gradcheck(A.UsageAllocation.apply, ua_in)
+    assert torch.autograd.gradcheck(FA.UsageAllocation.apply, ua_in)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -539,8 +534,8 @@ def test_usage_allocation_kernel_sorts_as_a_stable_sort(g, dtype):
     zeros = torch.zeros(4, n, dtype=dtype)
     args = (u_prev, zeros, torch.zeros(4, 1, n, dtype=dtype), torch.zeros(4, 1, dtype=dtype),
             torch.ones(4, 1, dtype=dtype))
-    u, alloc, phi = A._usage_allocation_kernel(*args)
-    u_t, alloc_t, phi_t = A._usage_allocation_forward(*args)
+    u, alloc, phi = FA._usage_allocation_kernel(*args)
+    u_t, alloc_t, phi_t = FA._usage_allocation_forward(*args)
     assert phi.dtype == torch.int32
     torch.testing.assert_close(phi.long(), phi_t, rtol=0, atol=0)
     torch.testing.assert_close(phi.long(), torch.sort(A.EPSILON + (1 - A.EPSILON) * u_prev, dim=-1, stable=True)[1],
@@ -558,18 +553,18 @@ def test_weighted_content_matches_and_gradcheck(g):
     beta, scale = 1 + 3 * rand(g, B, R), rand(g, B, R)
     inputs = tuple(t.requires_grad_() for t in (M, keys, beta, scale))
     want = scale.unsqueeze(-1) * A.content_weighting(M, keys, beta)
-    torch.testing.assert_close(A.weighted_content(*inputs), want, rtol=0, atol=1e-12)
+    torch.testing.assert_close(FA.weighted_content(*inputs), want, rtol=0, atol=1e-12)
     with torch.no_grad():  # the plain path without autograd gives the same values
-        torch.testing.assert_close(A.weighted_content(*inputs), want, rtol=0, atol=1e-12)
+        torch.testing.assert_close(FA.weighted_content(*inputs), want, rtol=0, atol=1e-12)
     weight = randn(g, B, R, N)
-    for a, b in zip(torch.autograd.grad((A.weighted_content(*inputs) * weight).sum(), inputs),
+    for a, b in zip(torch.autograd.grad((FA.weighted_content(*inputs) * weight).sum(), inputs),
                     torch.autograd.grad((want * weight).sum(), inputs), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
-    assert torch.autograd.gradcheck(A.WeightedContent.apply, inputs)
+    assert torch.autograd.gradcheck(FA.WeightedContent.apply, inputs)
     # one key, as the write uses it
     one = (M, keys[:, :1].detach().requires_grad_(), beta[:, :1].detach().requires_grad_(),
            scale[:, :1].detach().requires_grad_())
-    assert torch.autograd.gradcheck(A.WeightedContent.apply, one)
+    assert torch.autograd.gradcheck(FA.WeightedContent.apply, one)
 
 
 def test_weighted_content_in_float32_matches_the_plain_weighting(g):
@@ -579,7 +574,7 @@ def test_weighted_content_in_float32_matches_the_plain_weighting(g):
     M[0, 2], keys[1, 0] = 0.0, 0.0
     beta, scale = (1 + 3 * rand(g, B, R)).float(), rand(g, B, R).float()
     inputs = tuple(t.requires_grad_() for t in (M, keys, beta, scale))
-    got, want = A.weighted_content(*inputs), scale.unsqueeze(-1) * A.content_weighting(M, keys, beta)
+    got, want = FA.weighted_content(*inputs), scale.unsqueeze(-1) * A.content_weighting(M, keys, beta)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
     weight = randn(g, B, R, N).float()
     grads = [torch.autograd.grad((out * weight).sum(), inputs) for out in (got, want)]
@@ -618,8 +613,8 @@ def test_weighted_read_matches_and_gradcheck(g):
         w = directional + scale.unsqueeze(-1) * A.content_weighting(M, keys, beta)
         return w, A.read(M, w)
 
-    assert_matches_plain(A.weighted_read, plain, inputs, g)
-    assert torch.autograd.gradcheck(A.WeightedRead.apply, inputs)
+    assert_matches_plain(FA.weighted_read, plain, inputs, g)
+    assert torch.autograd.gradcheck(FA.WeightedRead.apply, inputs)
 
 
 def test_weighted_write_matches_and_gradcheck(g):
@@ -635,10 +630,10 @@ def test_weighted_write_matches_and_gradcheck(g):
         w = alloc + scale * A.content_weighting(M, key, beta).squeeze(1)
         return w, A.erase_and_write(M, w, erase, vector)
 
-    got = assert_matches_plain(A.weighted_write, plain, inputs, g)
+    got = assert_matches_plain(FA.weighted_write, plain, inputs, g)
     # the memory a tape replays with EraseAndWrite is bit for bit the one written here
-    assert torch.equal(A.fused_erase_and_write(M, got[0], erase, vector), got[1])
-    assert torch.autograd.gradcheck(A.WeightedWrite.apply, inputs)
+    assert torch.equal(FA.erase_and_write(M, got[0], erase, vector), got[1])
+    assert torch.autograd.gradcheck(FA.WeightedWrite.apply, inputs)
 
 
 def usage_allocation_inputs(g, n):
@@ -659,7 +654,7 @@ def usage_allocation_reference(u_prev, ww_prev, wr_prev, f, gate, stop_gradient=
 def test_usage_allocation_matches_reference_and_gradcheck(g, n):
     inputs = tuple(t.requires_grad_() for t in usage_allocation_inputs(g, n))
     for stop in (True, False):
-        got = A.usage_allocation(*inputs, stop_gradient=stop)
+        got = FA.usage_allocation(*inputs, stop_gradient=stop)
         want = usage_allocation_reference(*inputs, stop_gradient=stop)
         for a, b in zip(got, want, strict=True):
             torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
@@ -672,11 +667,11 @@ def test_usage_allocation_matches_reference_and_gradcheck(g, n):
             if a is not None:
                 torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
     with torch.no_grad():
-        for a, b in zip(A.usage_allocation(*inputs), usage_allocation_reference(*inputs), strict=True):
+        for a, b in zip(FA.usage_allocation(*inputs), usage_allocation_reference(*inputs), strict=True):
             torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
 
     def fn(*args):
-        return A.UsageAllocation.apply(*args)
+        return FA.UsageAllocation.apply(*args)
 
     assert torch.autograd.gradcheck(fn, inputs)
     assert torch.autograd.gradcheck(lambda *a: fn(*a)[0], inputs)  # only u_t used
@@ -693,7 +688,7 @@ def test_usage_allocation_gradient_where_a_free_gate_frees_a_slot_fully(g):
     wr_prev[0, 1, 3] = 1.0
     f[0, 1] = 1.0
     inputs = tuple(t.requires_grad_() for t in (u_prev, ww_prev, wr_prev, f, gate))
-    got = A.usage_allocation(*inputs, stop_gradient=False)
+    got = FA.usage_allocation(*inputs, stop_gradient=False)
     want = usage_allocation_reference(*inputs, stop_gradient=False)
     assert got[0][0, 3].item() == 0.0
     weights = (randn(g, B, N), randn(g, B, N))
@@ -702,7 +697,7 @@ def test_usage_allocation_gradient_where_a_free_gate_frees_a_slot_fully(g):
     for a, b in zip(ga, gb, strict=True):
         assert torch.isfinite(a).all()
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
-    assert torch.autograd.gradcheck(A.UsageAllocation.apply, inputs)
+    assert torch.autograd.gradcheck(FA.UsageAllocation.apply, inputs)
 
 
 def sparse_link_inputs(g, n=13, k=3, index_dtype=torch.int32):
@@ -735,7 +730,7 @@ def sparse_link_reference(values, index, ww, p, wr, mode_b, mode_f, k):
 @pytest.mark.parametrize("index_dtype", [torch.int32, torch.int64])
 def test_sparse_link_function_matches_reference_and_gradcheck(g, kernels, index_dtype, monkeypatch):
     if not kernels:  # the torch code CUDA runs: no Numba kernels, int64 indices for gather and scatter
-        monkeypatch.setattr(Lk, "_kernels", None)
+        monkeypatch.setattr(fast_threads, "kernels", None)
         monkeypatch.setattr(Lk, "_INT32_INDEX", False)
     values, index, ww, p, wr, mode_b, mode_f, k = sparse_link_inputs(g, index_dtype=index_dtype)
     diff = (values, ww, p, wr, mode_b, mode_f)
@@ -743,7 +738,7 @@ def test_sparse_link_function_matches_reference_and_gradcheck(g, kernels, index_
     values, ww, p, wr, mode_b, mode_f = diff
 
     def fused(values, ww, p, wr, mode_b, mode_f):
-        return Lk.sparse_link(values, index, ww, p, wr, mode_b, mode_f, k)
+        return FL.sparse_link(values, index, ww, p, wr, mode_b, mode_f, k)
 
     def reference(values, ww, p, wr, mode_b, mode_f):
         return sparse_link_reference(values, index, ww, p, wr, mode_b, mode_f, k)

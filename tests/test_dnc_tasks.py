@@ -130,7 +130,7 @@ def test_the_cli_restarts_itself_with_the_openmp_spincount_and_keeps_an_explicit
     import sys
 
     script = tmp_path / "show.py"
-    script.write_text("import os, sys\nfrom dnc.perf import with_openmp_spincount\n"
+    script.write_text("import os, sys\nfrom dnc.fast.perf import with_openmp_spincount\n"
                       "print('started')\nwith_openmp_spincount()\n"
                       "print(os.environ.get('GOMP_SPINCOUNT'), sys.argv[1:], sys.flags.optimize)\n")
     env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"}

@@ -35,7 +35,7 @@ import numba
 import numpy as np
 from numba import njit, prange  # in the serial builds prange runs as range
 
-from .addressing import EPSILON
+from ..addressing import EPSILON
 
 HEADS = 4
 """The read heads a link kernel takes: `link.py` pads fewer with zero heads and leaves more to torch.
