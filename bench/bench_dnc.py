@@ -13,6 +13,14 @@ outputs are checked against the `DNC`'s before anything is timed).
     python bench/bench_dnc.py --memory_only    # the saved-bytes counts only, no timing
     python bench/bench_dnc.py --kernel_threads pool   # the kernels split on Python threads (the fallback)
     GOMP_SPINCOUNT=300000 python bench/bench_dnc.py   # libgomp's default spin (the benchmark sets 10000)
+    python bench/bench_dnc.py --against /tmp/before   # against another checkout's dnc/ (see below)
+
+`--against DIR` times this checkout's DNC against the `dnc/` package of another checkout `DIR`
+(for example `git worktree add /tmp/before HEAD~1`), paired round by round in one process: the
+dense and the sparse (K = 8) step at B = 32, N = 256, and the training rate of the quick MDN-DNC
+(`dtc-quick/mdn-dnc`: N = 64, W = 32, R = 4, hidden 256, batches of 16; an MDN-RNN of this
+checkout whose DNC is either package's, with the same weights). `paired` below 1 is faster than
+the other checkout.
 
 Time: forward+backward passes over `--steps` timesteps, divided by the timesteps, after one
 warm-up pass each (which also compiles the Numba kernels). The configurations of a group (B = 1
@@ -31,9 +39,13 @@ machine or its load (`--memory_only` prints them without timing anything).
 from __future__ import annotations
 
 import argparse
+import hashlib
+import importlib.util
 import os
+import shutil
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -47,6 +59,7 @@ import torch.nn.functional as F  # noqa: E402
 from dnc import DNC  # noqa: E402
 from dnc.fast import threads as fast_threads  # noqa: E402
 from dnc.fast.perf import count_saved, tune_allocator  # noqa: E402
+from worldmodels.memory.mdnrnn import MDNRNN, model_loss  # noqa: E402
 
 EPS = 1e-6
 
@@ -55,7 +68,7 @@ EPS = 1e-6
 # The baseline: a plain batched DNC, every equation left to autograd
 # ---------------------------------------------------------------------------------------------
 def reference_forward(model: DNC, x: torch.Tensor) -> torch.Tensor:
-    """The DNC's equations written out directly (EQUATIONS.md 1-14), with `model`'s weights."""
+    """The DNC's equations written out directly (docs/dnc.md, eqs. 1-14), with `model`'s weights."""
     T, B, _ = x.shape
     N, W, R, H = model.memory_slots, model.memory_width, model.read_heads, model.hidden_size
     z = lambda *s: x.new_zeros(*s)  # noqa: E731
@@ -120,6 +133,7 @@ def measure_group(configs, B, T, X, repeats, device, timed=True):
         try:
             y = forward(model, x)
             y.sum().backward()
+            getattr(forward, "after_backward", lambda _model: None)(model)  # an optimiser's step, say
         finally:
             fast_threads.KERNEL_THREADS = default
         if device.type == "cuda":
@@ -161,6 +175,105 @@ def dnc_forward(model, x):
     return model(x)[0]
 
 
+# ---------------------------------------------------------------------------------------------
+# Against another checkout
+# ---------------------------------------------------------------------------------------------
+def load_dnc_package(root: Path):
+    """The `dnc` package of the checkout at `root`, imported as `dnc_against` (beside this one's).
+
+    It is imported from a copy, `dnc_against/` in the temporary folder: Numba's cache of the other
+    checkout's kernels names their module `dnc...`, which is this checkout's package here."""
+    if not (root / "dnc" / "__init__.py").is_file():
+        raise SystemExit(f"error: --against {root}: no dnc/__init__.py there")
+    copy = Path(tempfile.gettempdir()) / f"bench_dnc_{hashlib.sha1(str(root).encode()).hexdigest()[:8]}" / "dnc_against"
+    shutil.copytree(root / "dnc", copy, ignore=shutil.ignore_patterns("__pycache__"), dirs_exist_ok=True)
+    init = copy / "__init__.py"
+    spec = importlib.util.spec_from_file_location("dnc_against", init, submodule_search_locations=[str(init.parent)])
+    package = importlib.util.module_from_spec(spec)
+    sys.modules["dnc_against"] = package
+    spec.loader.exec_module(package)
+    return package
+
+
+QUICK_MODEL = dict(z_dim=64, action_dim=2, hidden_dim=256, mixtures=5, predict_done=True, model_type="dnc",
+                   memory_slots=64, memory_width=32, read_heads=4, done_pos_weight=10.0)
+"""The quick MDN-DNC of `dtc-quick/mdn-dnc` (Take Cover's latent and actions)."""
+
+
+def quick_model(dnc_class=None) -> MDNRNN:
+    """The quick MDN-DNC with seed-0 weights; with `dnc_class`, its DNC replaced by one of that class
+    carrying the same weights."""
+    torch.manual_seed(0)
+    model = MDNRNN(**QUICK_MODEL)
+    if dnc_class is not None:
+        mine = model.core.dnc
+        other = dnc_class(mine.input_size, mine.output_size, mine.hidden_size, mine.memory_slots,
+                          mine.memory_width, mine.read_heads)
+        other.load_state_dict(mine.state_dict())
+        model.core.dnc = other
+    return model
+
+
+def training_pass(batch: int, steps: int):
+    """A forward for `measure_group`: one training step of an MDN-RNN on a fixed random batch
+    (`[steps, batch]` latents, actions, targets, dones), returning the loss; its `after_backward`
+    is the Adam update."""
+    g = torch.Generator().manual_seed(1)
+    z = torch.randn(steps, batch, QUICK_MODEL["z_dim"], generator=g)
+    a = torch.rand(steps, batch, QUICK_MODEL["action_dim"], generator=g)
+    target = torch.randn(steps, batch, QUICK_MODEL["z_dim"], generator=g)
+    done = torch.rand(steps, batch, generator=g) < 0.01
+    mask = torch.ones(steps, batch, dtype=torch.bool)
+    optimisers = {}
+
+    def forward(model, _x):
+        prediction, _ = model(z, a)
+        return model_loss(prediction, target, done, mask, QUICK_MODEL["done_pos_weight"])[0]
+
+    def after_backward(model):
+        optimisers.setdefault(id(model), torch.optim.Adam(model.parameters(), lr=1e-4)).step()
+
+    forward.after_backward = after_backward
+    return forward
+
+
+def against(a, device) -> int:
+    """`--against`: this checkout's DNC paired with another checkout's (see the module docstring)."""
+    other = load_dnc_package(Path(a.against).resolve())
+    repeats = a.repeats if a.repeats is not None else 9
+    T, X, Y, H, W, R, B = a.steps, 32, 32, 256, 64, 4, 32
+    print(f"DNC against {a.against} ({other.__file__}): {device}, {torch.get_num_threads()} threads, "
+          f"torch {torch.__version__}, T={T}, B={B}, {repeats} interleaved rounds, load average "
+          f"{os.getloadavg()[0]:.2f}")
+
+    def build(cls, **kw):
+        torch.manual_seed(0)
+        return cls(X, Y, hidden_size=H, memory_slots=256, memory_width=W, read_heads=R, **kw).to(device)
+
+    rows = []
+    for label, kw in (("dense", {}), ("sparse K=8", dict(sparse_k=8))):
+        mine, theirs = build(DNC, **kw), build(other.DNC, **kw)
+        with torch.no_grad():
+            x = torch.randn(6, 3, X, device=device)
+            err = (mine(x)[0] - theirs(x)[0]).abs().max().item()
+        print(f"  N=256 {label}: max |difference| of the outputs {err:.2e}")
+        rows += measure_group([(f"N=256 {label}, against", theirs, dnc_forward),
+                               (f"N=256 {label}, this", mine, dnc_forward)], B, T, X, repeats, device)
+    quick_b, quick_t = 16, 64
+    forward = training_pass(quick_b, quick_t)
+    rows += measure_group([("quick MDN-DNC training, against", quick_model(other.DNC).to(device), forward),
+                           ("quick MDN-DNC training, this", quick_model().to(device), forward)],
+                          quick_b, quick_t, X, repeats, device)
+    print(f"\n{'configuration':34s} {'B':>3s} {'ms/step':>9s} {'median':>9s} {'paired':>7s} {'steps/s':>9s}")
+    for r in rows:
+        print(f"{r['name']:34s} {r['B']:3d} {r['ms']:9.3f} {r['median_ms']:9.3f} {r['paired']:7.3f} "
+              f"{r['B'] * 1e3 / r['ms']:9.0f}")
+    print("\npaired ratios, this checkout's time over the other's (median over rounds; below 1 is faster):")
+    for mine in rows[1::2]:
+        print(f"  {mine['name'].rsplit(',', 1)[0]:30s} {mine['paired']:.3f}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=2, help="torch (and Numba) threads")
@@ -175,6 +288,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no_tune_allocator", action="store_true", help="leave glibc malloc as it is")
     ap.add_argument("--kernel_threads", choices=("auto", "numba", "pool", "serial"), default="auto",
                     help="how the Numba kernels use the threads (dnc.link.KERNEL_THREADS)")
+    ap.add_argument("--against", metavar="DIR", default=None,
+                    help="time this checkout's DNC paired against the dnc/ package of the checkout DIR")
     ap.add_argument("--memory_only", action="store_true",
                     help="only count the saved bytes per timestep (no timing: the counts do not depend on load)")
     a = ap.parse_args(argv)
@@ -183,6 +298,8 @@ def main(argv=None) -> int:
     fast_threads.KERNEL_THREADS = a.kernel_threads
     tuned = False if a.no_tune_allocator else tune_allocator()
     device = torch.device("cuda" if a.gpu and torch.cuda.is_available() else "cpu")
+    if a.against is not None:
+        return against(a, device)
     repeats = a.repeats if a.repeats is not None else 3 if a.quick else 5
     if repeats < 1:
         ap.error(f"--repeats must be at least 1, got {repeats}")

@@ -1,4 +1,5 @@
-"""The DNC module: interface, state helpers, gradients, batching, truncation, sparse vs dense.
+"""The DNC module: interface, state helpers, gradients, batching, truncation, sparse vs dense, and
+the fast layer against the reference step on every path.
 
 Small odd sizes (X=3, Y=2, H=11, N=7, W=5, R=3) so that a transposed index cannot pass; float64
 where values are compared exactly or numerically differentiated.
@@ -360,6 +361,47 @@ def test_sparse_equals_dense_when_k_covers_every_slot():
     g_d = torch.autograd.grad(y_d.pow(2).sum(), list(dense.parameters()))
     g_s = torch.autograd.grad(y_s.pow(2).sum(), list(sparse.parameters()))
     for a, b in zip(g_s, g_d, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("sparse_k", [0, 3])
+@pytest.mark.parametrize("kernels", [True, False])
+@pytest.mark.parametrize("path", ["autograd", "no_grad", "in_place", "step", "memory_checkpoint"])
+def test_every_path_of_the_fast_layer_equals_the_reference_step(sparse_k, kernels, path, monkeypatch):
+    """The fast layer against `DNC.reference_step` on each of its paths: with and without autograd,
+    in place, one `step` at a time, with a memory checkpoint; dense and sparse; the Numba kernels or
+    torch's operations. The final state is compared field by field, and under autograd the gradients
+    of the weights and of the initial memory too."""
+    if not kernels:
+        monkeypatch.setattr(fast_threads, "kernels", None)
+    fast = make(sparse_k=sparse_k, memory_checkpoint=2 if path == "memory_checkpoint" else 0)
+    reference = make(sparse_k=sparse_k, fused=False)
+    x, B = inputs(6, 2), 2
+
+    def run(model):
+        state = model.initial_state(B, dtype=torch.float64)
+        memory = torch.randn(B, N, W, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+        state = state._replace(memory=memory.requires_grad_(torch.is_grad_enabled()))
+        if path == "step":
+            ys, final = [], state
+            for x_t in x.unbind(0):
+                y_t, final = model.step(x_t, final)
+                ys.append(y_t)
+            y = torch.stack(ys)
+        else:
+            y, final = model(x, state, in_place=path == "in_place")
+        grads = []
+        if torch.is_grad_enabled():
+            grads = torch.autograd.grad(y.square().sum(), [*model.parameters(), state.memory])
+        return [y, *final], grads
+
+    with torch.no_grad() if path in ("no_grad", "in_place") else torch.enable_grad():
+        got, got_grads = run(fast)
+        want, want_grads = run(reference)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a.detach(), b.detach(), rtol=0, atol=1e-12)
+    assert len(got_grads) == len(want_grads)
+    for a, b in zip(got_grads, want_grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
 
 

@@ -1,7 +1,7 @@
 """Each DNC addressing function against an explicit Python loop, on small odd sizes.
 
 Sizes `B=2, N=7, W=5, R=3` (and 13 slots where a second size helps) so that a transposed index
-cannot pass. The loops are written from shared/dnc/EQUATIONS.md, independently of dnc/.
+cannot pass. The loops are written from the equations (docs/dnc.md), independently of dnc/.
 """
 
 import math

@@ -206,8 +206,8 @@ class UsageAllocation(torch.autograd.Function):
     The gradient flows through the sorted values, not the permutation (as `allocation`).
     `w^w_{t-1}` gets a gradient only when it requires one (`stop_usage_gradient=False`).
     On contiguous CPU float tensors (with Numba) each direction is one kernel call, whose sort is a
-    stable radix sort on the usages' bits (torch's stable sort alone cost 0.4 ms at B = 32, N =
-    256); elsewhere torch operations.
+    stable radix sort on the usages' bits (cheaper than torch's stable sort at the DNC's sizes);
+    elsewhere torch operations.
     """
 
     @staticmethod

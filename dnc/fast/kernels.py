@@ -5,15 +5,15 @@ backward after the softmax, the usage and allocation (retention, usage, the sort
 allocation's products in one call), the interface vector's squashing both ways, and the LSTM
 cell's backward.
 
-`DenseLink`, `SparseLink` (dnc/link.py), `EraseAndWrite`, `WeightedWrite`, `WeightedRead`,
-`WeightedContent` and `UsageAllocation` (dnc/addressing.py), `SquashedInterface` and `LSTMGates`
-(dnc/dnc.py) call these for contiguous CPU tensors when Numba is importable, and fall back to
+`DenseLink`, `SparseLink` (`dnc.fast.link`), `EraseAndWrite`, `WeightedWrite`, `WeightedRead`,
+`WeightedContent` and `UsageAllocation` (`dnc.fast.addressing`), `SquashedInterface` and `LSTMGates`
+(`dnc.fast.controller`) call these for contiguous CPU tensors when Numba is importable, and fall back to
 batched torch operations otherwise (CUDA, or no Numba). Each link kernel works on one row
 `L[b, i, :]` at a time, so the row stays in the cache while every quantity that needs it is
 computed; every kernel works sample by sample, so a batch split across threads never has two
 threads write the same output. The mathematics is that of the plain functions
-(`link.link_update`, `link.directional_weights`, `addressing.erase_and_write`,
-`cosine_similarity`, `retention`, `usage`, `allocation`, `dnc.squash_interface`, the torch code
+(the reference layer: `dnc.link.link_update`, `directional_weights`, `dnc.addressing.erase_and_write`,
+`cosine_similarity`, `retention`, `usage`, `allocation`, `dnc.interface.squash_interface`, the torch code
 of the Functions' backwards); the tests compare them. The squashing kernels call Numba's scalar
 `exp` (no vectorised one without Intel's SVML), so the kernels squash only the interface's few
 values per sample, and the LSTM cell's `[B, 4H]` gates stay with torch.
@@ -22,7 +22,7 @@ Every kernel loops over the batch with `prange` and releases the GIL (`nogil`). 
 the serial builds (`prange` runs as `range`). The big kernels named in `PARALLEL` also have a
 `parallel=True` build in `PARALLEL_KERNELS`, whose `prange` hands the samples to Numba's threads;
 each sample is still computed by one thread with the serial build's arithmetic, and the tests
-check that both builds give the same bits. `link._run` chooses between them, and falls back to
+check that both builds give the same bits. `dnc.fast.threads.run` chooses between them, and falls back to
 splitting the batch across Python threads where Numba's threads do not run on OpenMP.
 """
 
@@ -39,9 +39,8 @@ from ..addressing import EPSILON
 
 HEADS = 4
 """The read heads a link kernel takes: `link.py` pads fewer with zero heads and leaves more to torch.
-(Four heads written out let each row's single pass keep every head's sums in registers; a loop
-over a run-time head count took more passes over each row, and 1.1-1.2x (forward) and 1.3-1.4x
-(backward) the time.)"""
+(Four heads written out let each row's single pass keep every head's sums in registers, where a
+loop over a run-time head count makes more passes over each row.)"""
 
 
 def _link_forward(prev_link, w, p, wr, link, fwd, bwd):  # pragma: no cover - compiled
@@ -158,9 +157,8 @@ def _content_similarity(similarity, memory, keys, memory_norm, key_norm):  # pra
     """The cosine similarity of eq. 3, `similarity[b, h, n] = k_h . M_n / (key_norm_h memory_norm_n
     + eps)`, with `memory_norm [B, N] = sqrt(|M_n|^2 + eps)` and `key_norm [B, H] = sqrt(|k_h|^2 +
     eps)`. One pass over the memory: each word's norm and its products with every key are taken
-    while it is in the cache (with torch's batched product and norm, which read the memory twice,
-    the content weighting's forward took about 1.3x as long in the model). Shapes: memory `[B, N,
-    W]`, keys `[B, H, W]`, similarity `[B, H, N]`.
+    while it is in the cache (torch's batched product and norm read the memory twice). Shapes:
+    memory `[B, N, W]`, keys `[B, H, W]`, similarity `[B, H, N]`.
     """
     B, N, W = memory.shape
     H = keys.shape[1]
@@ -649,12 +647,10 @@ KERNELS = {
 PARALLEL = ("link_backward", "content_similarity", "erase_write_forward", "erase_write_backward",
             "sparse_mix_forward", "sparse_mix_backward")
 """The kernels with a `parallel=True` build: those that pass over `[B, N, N]`, `[B, N, W]` or `[B, N,
-K]`. (The others are small. The parallel builds of the content backward, the interface's and the
-LSTM cell's kernels also gave different bits from their serial builds: LLVM vectorises their
-loops differently once `prange` outlines them. So did the link forward's, from N = 32 on, when
-loaded from Numba's cache (a fresh compilation agreed): an MDN-DNC trained on 2 threads differed
-from one trained on 1, issue 18. Without it the dense model's step took 1.04x the time at B = 32,
-N = 256, against 1.21x with every kernel on the pool.)"""
+K]`, except the link's forward. The others are small, and the parallel builds of some (the link's
+forward, the content backward, the interface's and the LSTM cell's kernels) give other bits than
+their serial builds on some CPUs (LLVM vectorises their loops differently once `prange` outlines
+them), which would make a model trained on two threads differ from one trained on one."""
 
 PARALLEL_KERNELS = {name: _compile(globals()["_" + name], parallel=True) for name in PARALLEL}
 

@@ -1,4 +1,4 @@
-"""Memory checkpointing: keep the memory `M_t` for backward only every `S` steps (issue 3).
+"""Memory checkpointing: keep the memory `M_t` for backward only every `S` steps.
 
 Without it every step keeps its own `[B, N, W]` memory for backward (the erase-and-write of the
 next step, both content weightings and the read all need it), and with the sparse link that is

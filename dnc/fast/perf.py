@@ -3,21 +3,21 @@ autograd keeps for backward.
 
 The DNC allocates a few large tensors per step (the `[B, N, N]` link and its gradient). glibc
 returns such blocks to the kernel on `free` and maps fresh, zero-filled pages on the next
-allocation, so every step pays page faults that cost several times the arithmetic (measured: 2.8
-ms to allocate and fill 8 MiB fresh against 0.34 ms reusing it). `tune_allocator()` asks glibc to
+allocation, so every step pays page faults that cost several times the arithmetic
+(`python bench/bench_dnc.py --no_tune_allocator` shows the difference). `tune_allocator()` asks glibc to
 keep freed blocks of up to 32 MiB for reuse. It changes the whole process's `malloc`, so it is
 opt-in: the benchmark and `python -m dnc.tasks` call it; library users may.
 
 `GOMP_SPINCOUNT`: torch's CPU builds run their parallel regions on GNU OpenMP, whose idle workers
 spin about 300,000 times before they sleep. The DNC's big Numba kernels run on threads of their
 own (Numba's OpenMP layer, a second GNU OpenMP runtime, or a pool of Python threads; see
-`dnc.link.KERNEL_THREADS`), which the spinning workers then crowd off the 2 cores; with
+`dnc.fast.threads.KERNEL_THREADS`), which the spinning workers then crowd off the cores; with
 `GOMP_SPINCOUNT=10000` the workers of both runtimes sleep sooner. libgomp reads it
 once, when torch is imported, so it must be in the environment before: the benchmark sets it,
 `python -m dnc.tasks` restarts itself with it (`with_openmp_spincount`), and a user may export it
-(an explicit value, libgomp's default included, is always kept). Measured, B = 32, N = 256, dense,
-forward+backward: about 10% faster with the pool; it slowed a B = 16 LSTM of 512 units by about as much and
-did not change the quick MDN-DNC (N = 64), so the stages leave it to the user (docs/dnc.md).
+(an explicit value, libgomp's default included, is always kept). It helps the big dense DNC and
+can slow an LSTM by as much (`GOMP_SPINCOUNT=300000 python bench/bench_dnc.py` against the
+default), so the stages leave it to the user (docs/dnc.md).
 
 `count_saved()` counts the bytes of the tensors autograd saves for backward while a graph is built
 (the benchmark's activation memory, and the tests of `memory_checkpoint`). A `MemoryTape` installs

@@ -116,7 +116,7 @@ def run(name: str, *args) -> None:
              for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
     futures = [_POOL.submit(kernel, *part) for part in parts[1:]]
     try:
-        kernel(*parts[0])  # the calling thread takes a part: handing every part to the pool cost 0.15 ms more
+        kernel(*parts[0])  # the calling thread takes a part: one hand-off fewer
     finally:
         for f in futures:
             f.result()
