@@ -9,10 +9,10 @@ Prints, single process:
 - env steps/s with random actions (``PommeTeamCompetition.step``: forward model, the four
   observation dicts, rewards, done and infos; resets not timed);
 - full games/s (and steps/s) with four SimpleAgents through the env;
-- the same engine and env loops for ``Baseline``: RULES.md §4 and §5 transcribed as directly
-  as possible (numpy board indexed per cell, tuple positions, dict occupancies, fog drawn cell
-  by cell, as the original is written). It is checked to agree with the engine, state for
-  state, on the benchmark's own games before it is timed.
+- the same engine and env loops for ``Baseline``: docs/pommerman_rules.md §4 and §5
+  transcribed as directly as possible (numpy board indexed per cell, tuple positions, dict
+  occupancies, fog drawn cell by cell, as the original is written). It is checked to agree with
+  the engine, state for state, on the benchmark's own games before it is timed.
 
 For scale: the original playground runs about 475 steps/s with four SimpleAgents on this
 machine (issue 6); the target is at least 5,000 engine steps/s with random actions.

@@ -1,5 +1,6 @@
-"""The NumPy CMA-ES (worldmodels/cmaes.py): conformance with Hansen's tutorial and pycma, the diagonal
-mode, the state round trip, maximisation, mu as a fraction, the Schaffer toy of appendix A.2, bad input.
+"""The NumPy CMA-ES (worldmodels/control/cmaes.py): conformance with Hansen's tutorial and pycma, the
+diagonal mode, the state round trip, maximisation, mu as a fraction, the Schaffer toy of appendix A.2,
+bad input.
 
 Conformance: median evaluations to reach f < 1e-8 over several seeds, default population, from
 x0 = ones with sigma0 = 1 (Rosenbrock: x0 = 0, sigma0 = 0.5); ours within 15% of pycma's with the same
@@ -21,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from worldmodels import cmaes as cmaes_module
-from worldmodels.cmaes import CMAES
+from worldmodels.control import cmaes as cmaes_module
+from worldmodels.control.cmaes import CMAES
 from worldmodels.toys import run_schaffer
 
 TARGET = 1e-8
@@ -46,7 +47,7 @@ def rosenbrock(X: np.ndarray) -> np.ndarray:
 
 
 PROBLEMS = {"sphere": (sphere, 1.0, 1.0), "ellipsoid": (ellipsoid, 1.0, 1.0), "rosenbrock": (rosenbrock, 0.0, 0.5)}
-PUBLISHED_10D = {"sphere": 1370, "ellipsoid": 4000, "rosenbrock": 5000}  # ../shared/MEASURED.md, pycma
+PUBLISHED_10D = {"sphere": 1370, "ellipsoid": 4000, "rosenbrock": 5000}  # pycma's counts with CSA, rounded
 
 
 @functools.cache

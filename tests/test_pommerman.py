@@ -1,4 +1,4 @@
-"""The Pommerman engine: trace replay, board generation, and the rules of RULES.md §4 one by one.
+"""The Pommerman engine: trace replay, board generation, and the rules of docs/pommerman_rules.md §4.
 
 Scenarios are small hand-built states (``scenario``) stepped with chosen actions; positions are
 (row, col); actions 0 Stop, 1 Up, 2 Down, 3 Left, 4 Right, 5 Bomb.

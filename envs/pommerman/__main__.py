@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--legacy-board", action="store_true",
                    help="draw the board as the original does from Python's random.seed(seed)")
     c = sub.add_parser("check", help="replay recorded traces and report differences")
-    c.add_argument("path", help="a .jsonl.gz file of traces (TRACES.md)")
+    c.add_argument("path", help="a .jsonl.gz file of traces (docs/traces.md)")
     args = parser.parse_args(argv)
     if args.command == "check":
         return check(args.path)

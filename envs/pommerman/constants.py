@@ -1,4 +1,4 @@
-"""Constants and enums of Pommerman ``PommeTeamCompetition-v0`` (RULES.md §1).
+"""Constants and enums of Pommerman ``PommeTeamCompetition-v0`` (docs/pommerman_rules.md §1).
 
 Positions are ``(row, col)``. Inside the engine a cell is the flat index ``row * 11 + col``.
 """
@@ -84,6 +84,6 @@ def teammate_of(agent_id: int) -> int:
 
 
 def enemies_of(agent_id: int) -> list[int]:
-    """Board values of the two enemies in increasing id, then AgentDummy (RULES.md §1)."""
+    """Board values of the two enemies in increasing id, then AgentDummy (docs/pommerman_rules.md §1)."""
     enemies = [int(Item.Agent0) + i for i in range(NUM_AGENTS) if i % 2 != agent_id % 2]
     return enemies + [int(Item.AgentDummy)]

@@ -1,11 +1,11 @@
 """The forward model of ``PommeTeamCompetition-v0``: board generation, one step, observations.
 
-Written from the specification in ``shared/pommerman/RULES.md`` (section numbers below refer to
-it), not from the original code. Quirks of the original are reproduced on purpose (§7).
+Written from the rules in ``docs/pommerman_rules.md`` (section numbers below refer to it), not
+from the original code. Quirks of the original are reproduced on purpose (§7).
 
 The state lives in plain Python lists for speed: the board is a flat list of 121 cell values,
 a cell is the flat index ``row * 11 + col``, and the step walks only the few agents, bombs and
-flames there are. ``get_state``/``set_state`` speak the traces' STATE format (TRACES.md).
+flames there are. ``get_state``/``set_state`` speak the traces' STATE format (docs/traces.md).
 """
 
 from __future__ import annotations
@@ -271,7 +271,7 @@ class Game:
     # ---- reset and state ------------------------------------------------------------------
 
     def reset(self, board: np.ndarray, items: dict) -> None:
-        """Start a game on ``board`` with hidden ``items`` (RULES.md §2, reset)."""
+        """Start a game on ``board`` with hidden ``items`` (docs/pommerman_rules.md §2, reset)."""
         self.board = [int(v) for v in np.asarray(board).ravel()]
         self.items = {r * N + c: int(v) for (r, c), v in items.items()}
         self.agents = [Agent(i, r * N + c) for i, (r, c) in enumerate(START_POSITIONS)]
@@ -312,8 +312,9 @@ class Game:
     def step(self, actions: Sequence[int]) -> None:
         """Advance one step with one action per agent (dead agents' actions are ignored).
 
-        The phases of RULES.md §4, in order. ``cur``/``des`` are the living agents' current
-        and desired cells, ``bcur``/``bdes`` the bombs'; ``occA``/``occB`` count desired cells.
+        The phases of docs/pommerman_rules.md §4, in order. ``cur``/``des`` are the living
+        agents' current and desired cells, ``bcur``/``bdes`` the bombs'; ``occA``/``occB`` count
+        desired cells.
         """
         alive = [a for a in self.agents if a.alive]
         acts = [int(actions[a.agent_id]) for a in alive]
@@ -704,7 +705,7 @@ def _mark_blast(B: list[int], marked: bytearray, cell: int, strength: int) -> No
 # --------------------------------------------------------------------------------------------
 
 def canonical_observation(obs: dict) -> dict:
-    """An observation as plain ints and lists, ``game_env`` left out (TRACES.md, OBS)."""
+    """An observation as plain ints and lists, ``game_env`` left out (docs/traces.md, OBS)."""
     out = {}
     for key in ("board", "bomb_blast_strength", "bomb_life", "bomb_moving_direction", "flame_life"):
         out[key] = np.asarray(obs[key]).astype(np.int64).tolist()

@@ -73,7 +73,7 @@ class PommeTeamCompetition(ParallelEnv):
     that is not an int in 0..5 raises ``ValueError`` naming the agent and the value.
 
     ## Observation Space
-    One dict per agent, as the original's (RULES.md §5):
+    One dict per agent, as the original's (docs/pommerman_rules.md §5):
 
     | key | type | dtype / space |
     |---|---|---|

@@ -1,9 +1,10 @@
-"""SimpleAgent, the original's rule-based opponent, written from ``SIMPLEAGENT.md``.
+"""SimpleAgent, the original's rule-based opponent, written from ``docs/simple_agent.md``.
 
 It draws from an injected ``random.Random`` at exactly the points the original draws from the
-global ``random`` module (SIMPLEAGENT.md §4), so that with ``random.Random(rng_seed)`` it repeats
-the recorded actions of the traces action for action. Quirks are kept: it is weak and often
-blows itself up (RULES.md §7.10). Section numbers in comments refer to SIMPLEAGENT.md.
+global ``random`` module (docs/simple_agent.md §4), so that with ``random.Random(rng_seed)`` it
+repeats the recorded actions of the traces action for action. Quirks are kept: it is weak and often
+blows itself up (docs/pommerman_rules.md §7.10). Section numbers in comments refer to
+docs/simple_agent.md.
 """
 
 from __future__ import annotations
@@ -307,7 +308,7 @@ def _is_stuck(board, q, reach, passable) -> bool:
     """True unless q's component holds a cell off q's row and column or beyond ``reach``.
 
     The original searches with a priority queue; its answer does not depend on the pop order,
-    so a flood fill is exact (SIMPLEAGENT.md §5.3).
+    so a flood fill is exact (docs/simple_agent.md §5.3).
     """
     seen = {q}
     stack = [q]
