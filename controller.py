@@ -11,7 +11,7 @@ Writes  DATA_DIR/GAME/EXPERIMENT/controller/
 Each generation, CMA-ES proposes --lambda_ candidates; each is scored by its mean cumulative reward
 over --trials episodes with their own seeds. In the dream (--in_dream) all lambda x trials episodes
 step the MDN-RNN together as one batch. Pommerman evolves a pair of controllers with two CMA-ES
-(thesis 3.1.4.3, Table 4.12; worldmodels/team_stages.py).
+(thesis 3.1.4.3, Table 4.12; worldmodels/pommerman/team_stages.py).
 
     python controller.py --tag dtc/mdn-lstm
     python controller.py --tag cr0/mdn-lstm --cores 48
@@ -30,27 +30,30 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from envs import game_spec
-from worldmodels import dream_check, seeding
-from worldmodels.agent import EpisodeJob, play_episode, run_episode
-from worldmodels.artefacts import load_npz, save_npz
-from worldmodels.cmaes import CMAES
-from worldmodels.curriculum import Curriculum
-from worldmodels.devices import set_threads
-from worldmodels.dream import dream_returns, first_latents
-from worldmodels.errors import UserError, report_errors
-from worldmodels.executors import Stragglers, make_executor
-from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, stage_threads
-from worldmodels.logs import CSVLog
-from worldmodels.mdnrnn import MODEL_FILE, load_model
-from worldmodels.media import write_gif
-from worldmodels.plots import plot_log
-from worldmodels.policy import ControllerShape, controller_shape
-from worldmodels.records import Inputs, Status
-from worldmodels.rollouts import rollout_ids, rollout_path
-from worldmodels.settings import ControllerSettings, resolve
-from worldmodels.team_stages import train_pair, write_pair_sidecars
-from worldmodels.vae import VISION_FILE, load_vision, tensor_to_frames
+from envs import game_spec, make_env
+from worldmodels import dream_check
+from worldmodels.control.agent import EpisodeJob, play_episode, run_episode
+from worldmodels.control.cmaes import CMAES
+from worldmodels.control.curriculum import Curriculum
+from worldmodels.control.dream import dream_returns, first_latents
+from worldmodels.control.policy import ControllerShape, controller_shape
+from worldmodels.core import seeding
+from worldmodels.core.artefacts import load_npz, save_npz
+from worldmodels.core.cli import resolve
+from worldmodels.core.devices import set_threads
+from worldmodels.core.errors import UserError, report_errors
+from worldmodels.core.executors import Stragglers, make_executor
+from worldmodels.core.layout import finish_stage, prepare_stage, stage_dir, stage_status, stage_threads
+from worldmodels.core.logs import CSVLog
+from worldmodels.core.media import write_gif
+from worldmodels.core.plots import plot_log
+from worldmodels.core.records import Inputs, Status
+from worldmodels.core.settings import ControllerSettings
+from worldmodels.data.rollouts import rollout_ids, rollout_path
+from worldmodels.memory.mdnrnn import MODEL_FILE, load_model
+from worldmodels.pommerman.team_stages import train_pair, write_pair_sidecars
+from worldmodels.vision.files import VISION_FILE, load_vision
+from worldmodels.vision.vae import tensor_to_frames
 
 STAGE = "controller"
 CONTROLLER_FILE = "controller.npz"
@@ -131,8 +134,6 @@ def load_state(path: Path, n: int) -> tuple[CMAES, Curriculum, list[dict]]:
 
 def write_samples(settings, folder, vae, model, shape, mean, starts, generation) -> None:
     """GIFs of the mean controller in the dream and in the real environment (thesis 4.2.1.4)."""
-    from envs import make_env
-
     if settings.in_dream:
         rngs, z0 = dream_starts(settings, starts, 10_000 + generation, 1)
         _, latents = dream_returns(model, shape, mean[None], z0[:1], settings.dream_max_len, settings.temperature,
@@ -151,7 +152,7 @@ def write_samples(settings, folder, vae, model, shape, mean, starts, generation)
 
 def inputs(settings: ControllerSettings) -> dict[str, Inputs]:
     """What the controller is trained on: the Vision and the Model, and in the dream the latents its
-    dreams start from (`worldmodels.records`)."""
+    dreams start from (`worldmodels.core.records`)."""
     vision, model = stage_dir(settings, "vision"), stage_dir(settings, "model")
     groups = {VISION_FILE: Inputs(vision, (VISION_FILE,)), MODEL_FILE: Inputs(model, (MODEL_FILE,))}
     if settings.in_dream:

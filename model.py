@@ -32,25 +32,33 @@ from tqdm import tqdm
 from envs import game_spec
 from envs.pommerman.constants import NUM_ACTIONS
 from envs.pommerman.frame import FRAME_SIZE
-from worldmodels import seeding
-from worldmodels.artefacts import save_npz
-from worldmodels.checkpoints import module_arrays, resume_training, save_snapshot
-from worldmodels.data import Episode, episode_batch, load_episode, load_frame_episode
-from worldmodels.devices import set_threads, torch_device
-from worldmodels.dream import dream, scripted_actions
-from worldmodels.errors import UserError, report_errors
-from worldmodels.executors import make_executor
-from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, stage_threads, upstream_settings
-from worldmodels.logs import CSVLog, read_log
-from worldmodels.mdnrnn import MODEL_FILE, build_model, load_model, model_loss
-from worldmodels.media import collage, upscale, write_gif, write_png
-from worldmodels.plots import plot_log
-from worldmodels.records import Inputs, Status
-from worldmodels.rollouts import load_frames, rollout_ids, rollout_path
-from worldmodels.sampler import draw, sample_mixture
-from worldmodels.settings import ModelSettings, resolve, to_dict
-from worldmodels.state_frames import board_images, decode, part_correct
-from worldmodels.vae import VISION_FILE, load_vision
+from worldmodels.control.dream import dream, scripted_actions
+from worldmodels.core import seeding
+from worldmodels.core.artefacts import save_npz
+from worldmodels.core.checkpoints import module_arrays, resume_training, save_snapshot
+from worldmodels.core.cli import resolve
+from worldmodels.core.devices import set_threads, torch_device
+from worldmodels.core.errors import UserError, report_errors
+from worldmodels.core.executors import make_executor
+from worldmodels.core.layout import (
+    finish_stage,
+    prepare_stage,
+    stage_dir,
+    stage_status,
+    stage_threads,
+    upstream_settings,
+)
+from worldmodels.core.logs import CSVLog, read_log
+from worldmodels.core.media import collage, upscale, write_gif, write_png
+from worldmodels.core.plots import plot_log
+from worldmodels.core.records import Inputs, Status
+from worldmodels.core.settings import ModelSettings, to_dict
+from worldmodels.data.episodes import Episode, episode_batch, load_episode, load_frame_episode
+from worldmodels.data.rollouts import load_frames, rollout_ids, rollout_path
+from worldmodels.data.state_frames import board_images, decode, part_correct
+from worldmodels.memory.mdnrnn import MODEL_FILE, build_model, load_model, model_loss
+from worldmodels.memory.sampler import draw, sample_mixture
+from worldmodels.vision.files import VISION_FILE, load_vision
 
 STAGE = "model"
 
@@ -248,7 +256,7 @@ def dream_gif(model, vae, episode: Episode, settings: ModelSettings, path: Path,
 
 def inputs(settings: ModelSettings) -> dict[str, Inputs]:
     """What the Model is made from: the rollouts (their actions and done flags, or their raw frames),
-    and the latents and Vision of stage 2 (`worldmodels.records`)."""
+    and the latents and Vision of stage 2 (`worldmodels.core.records`)."""
     rollouts = stage_dir(settings, "random_rollouts")
     names = tuple(rollout_path("", i).name for i in rollout_ids(rollouts))
     groups = {"the rollouts": Inputs(rollouts, names)}
@@ -265,7 +273,7 @@ def sidecars(settings: ModelSettings) -> list[str]:
 
 
 def status(settings: ModelSettings) -> Status:
-    """Whether the Model is trained for these settings on these inputs (`worldmodels.records`)."""
+    """Whether the Model is trained for these settings on these inputs (`worldmodels.core.records`)."""
     try:
         settings.z_dim = model_dims(settings)[0]  # as main() fills it in, from the Vision
     except UserError as error:

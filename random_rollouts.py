@@ -25,15 +25,23 @@ import numpy as np
 from tqdm import tqdm
 
 from envs import game_spec
-from worldmodels.artefacts import write_json
-from worldmodels.errors import report_errors
-from worldmodels.executors import make_executor
-from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status
-from worldmodels.logs import CSVLog
-from worldmodels.media import write_gif
-from worldmodels.records import Status
-from worldmodels.rollouts import AGENTS_PER_GAME, RolloutJob, collect_game, collect_rollout, read_rollout, rollout_path
-from worldmodels.settings import RolloutSettings, identity, resolve
+from worldmodels.core.artefacts import write_json
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import report_errors
+from worldmodels.core.executors import make_executor
+from worldmodels.core.layout import finish_stage, prepare_stage, stage_dir, stage_status
+from worldmodels.core.logs import CSVLog
+from worldmodels.core.media import write_gif
+from worldmodels.core.records import Status
+from worldmodels.core.settings import RolloutSettings, identity
+from worldmodels.data.rollouts import (
+    AGENTS_PER_GAME,
+    RolloutJob,
+    collect_game,
+    collect_rollout,
+    read_rollout,
+    rollout_path,
+)
 
 STAGE = "random_rollouts"
 SUMMARY = "summary.json"
@@ -92,7 +100,8 @@ def sidecars(settings: RolloutSettings) -> list[str]:
 
 
 def status(settings: RolloutSettings) -> Status:
-    """Whether every rollout of these settings is on disk as this stage wrote it (`worldmodels.records`)."""
+    """Whether every rollout of these settings is on disk as this stage wrote it
+    (`worldmodels.core.records`)."""
     settings = fill_game_defaults(settings)
     return stage_status(settings, STAGE, {}, outputs(settings), sidecars(settings), "this rollout set")
 

@@ -10,7 +10,7 @@ Writes  DATA_DIR/GAME/EXPERIMENT/test/
 deviation, best and worst cumulative reward are printed as a table beside the random agent's when
 that has been tested. The random agent (thesis 4.1.1.5) uses the trained Vision and Model with
 controller weights drawn from N(0, 1), new ones for every episode. Pommerman tests the controller
-pair's win rate against SimpleAgents (thesis 4.3.1.5; worldmodels/team_stages.py).
+pair's win rate against SimpleAgents (thesis 4.3.1.5; worldmodels/pommerman/team_stages.py).
 
     python test.py --tag dtc/mdn-lstm
     python test.py --tag dtc/mdn-lstm --random_agent
@@ -26,19 +26,20 @@ import numpy as np
 from tqdm import tqdm
 
 from envs import game_spec
-from worldmodels import seeding, tags
-from worldmodels.agent import EpisodeJob, run_episode
-from worldmodels.artefacts import Field, load_npz, save_npz
-from worldmodels.errors import UserError, report_errors
-from worldmodels.executors import make_executor
-from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, upstream_settings
-from worldmodels.mdnrnn import MODEL_FILE
-from worldmodels.media import write_gif
-from worldmodels.policy import ControllerShape, controller_shape
-from worldmodels.records import Inputs, Status
-from worldmodels.settings import ControllerSettings, TestSettings, resolve
-from worldmodels.team_stages import is_team_folder, pair_win_rate, print_win_rates
-from worldmodels.vae import VISION_FILE
+from worldmodels.control.agent import EpisodeJob, run_episode
+from worldmodels.control.policy import ControllerShape, controller_shape
+from worldmodels.core import seeding, tags
+from worldmodels.core.artefacts import Field, load_npz, save_npz
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import UserError, report_errors
+from worldmodels.core.executors import make_executor
+from worldmodels.core.layout import finish_stage, prepare_stage, stage_dir, stage_status, upstream_settings
+from worldmodels.core.media import write_gif
+from worldmodels.core.records import Inputs, Status
+from worldmodels.core.settings import ControllerSettings, TestSettings
+from worldmodels.memory.mdnrnn import MODEL_FILE
+from worldmodels.pommerman.team_stages import is_team_folder, pair_win_rate, print_win_rates
+from worldmodels.vision.files import VISION_FILE
 
 STAGE = "test"
 CONTROLLER_FILE = "controller.npz"
@@ -96,7 +97,7 @@ def result_name(settings: TestSettings) -> str:
 
 
 def record_name(settings: TestSettings) -> str:
-    """Each agent's results have a record of their own (`worldmodels.records`)."""
+    """Each agent's results have a record of their own (`worldmodels.core.records`)."""
     return f"record-{result_name(settings)}.json"
 
 

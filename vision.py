@@ -27,21 +27,30 @@ import torch
 from tqdm import tqdm
 
 from envs import game_spec
-from worldmodels import seeding
-from worldmodels.artefacts import check_headers, trained_epochs
-from worldmodels.checkpoints import resume_training, save_snapshot
-from worldmodels.data import FrameStream
-from worldmodels.devices import autocast, bf16_supported, set_threads, torch_device
-from worldmodels.errors import UserError, report_errors
-from worldmodels.executors import make_executor
-from worldmodels.layout import finish_stage, prepare_stage, stage_dir, stage_status, stage_threads, upstream_settings
-from worldmodels.logs import CSVLog, read_log
-from worldmodels.media import collage, upscale, write_png
-from worldmodels.plots import plot_log
-from worldmodels.records import Inputs, Status
-from worldmodels.rollouts import load_frames, rollout_ids, rollout_path, rollout_schema, state_rollout_schema
-from worldmodels.settings import VisionSettings, identity, resolve, to_dict
-from worldmodels.vae import VISION_FILE, build_vision, encode_rollout, save_vision, vae_loss
+from worldmodels.core import seeding
+from worldmodels.core.artefacts import check_headers, trained_epochs
+from worldmodels.core.checkpoints import resume_training, save_snapshot
+from worldmodels.core.cli import resolve
+from worldmodels.core.devices import autocast, bf16_supported, set_threads, torch_device
+from worldmodels.core.errors import UserError, report_errors
+from worldmodels.core.executors import make_executor
+from worldmodels.core.layout import (
+    finish_stage,
+    prepare_stage,
+    stage_dir,
+    stage_status,
+    stage_threads,
+    upstream_settings,
+)
+from worldmodels.core.logs import CSVLog, read_log
+from worldmodels.core.media import collage, upscale, write_png
+from worldmodels.core.plots import plot_log
+from worldmodels.core.records import Inputs, Status
+from worldmodels.core.settings import VisionSettings, identity, to_dict
+from worldmodels.data.episodes import FrameStream
+from worldmodels.data.rollouts import load_frames, rollout_ids, rollout_path, rollout_schema, state_rollout_schema
+from worldmodels.vision.files import VISION_FILE, build_vision, encode_rollout, save_vision
+from worldmodels.vision.vae import vae_loss
 
 STAGE = "vision"
 SAMPLES = 8  # frames in each sample collage
@@ -72,7 +81,7 @@ def rollout_files(settings: VisionSettings) -> list[Path]:
 
 
 def inputs(settings: VisionSettings) -> dict[str, Inputs]:
-    """What the Vision is made from: the rollout files (`worldmodels.records`)."""
+    """What the Vision is made from: the rollout files (`worldmodels.core.records`)."""
     folder = stage_dir(settings, "random_rollouts")
     return {"the rollouts": Inputs(folder, tuple(rollout_path("", i).name for i in rollout_ids(folder)))}
 

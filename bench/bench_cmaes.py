@@ -1,4 +1,5 @@
-"""CMA-ES `tell` time per generation: ours (worldmodels/cmaes.py) against pycma in the same process.
+"""CMA-ES `tell` time per generation: ours (worldmodels/control/cmaes.py) against pycma in the same
+process.
 
 Two cases of issue 5's benchmark, population lambda = 64 with mu = 1/4 as in the thesis:
 - n = 1,088 (the Take Cover controller, Table 4.6) with the full covariance;
@@ -55,7 +56,7 @@ def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import numpy as np
 
-    from worldmodels.cmaes import CMAES
+    from worldmodels.control.cmaes import CMAES
 
     try:
         import cma

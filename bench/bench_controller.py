@@ -22,9 +22,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from worldmodels.dream import dream_returns  # noqa: E402
-from worldmodels.mdnrnn import MDNRNN  # noqa: E402
-from worldmodels.policy import controller_shape  # noqa: E402
+from worldmodels.control.dream import dream_returns  # noqa: E402
+from worldmodels.control.policy import controller_shape  # noqa: E402
+from worldmodels.memory.mdnrnn import MDNRNN  # noqa: E402
 
 
 def dream_generation(model_type: str, population: int, trials: int, steps: int, alone: int) -> tuple[float, float]:

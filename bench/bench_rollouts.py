@@ -19,8 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import random_rollouts  # noqa: E402
 from envs import game_spec, make_env  # noqa: E402
-from worldmodels.random_policy import RandomPolicy  # noqa: E402
-from worldmodels.rollouts import rollout_seeds  # noqa: E402
+from worldmodels.data.random_policy import RandomPolicy  # noqa: E402
+from worldmodels.data.rollouts import rollout_seeds  # noqa: E402
 
 
 def bare_env(game: str, frames: int, max_steps: int | None) -> float:

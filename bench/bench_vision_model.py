@@ -20,10 +20,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from worldmodels.devices import autocast, bf16_supported  # noqa: E402
-from worldmodels.mdnrnn import MDNRNN, model_loss  # noqa: E402
-from worldmodels.sampler import draw, sample_mixture  # noqa: E402
-from worldmodels.vae import ConvVAE, vae_loss  # noqa: E402
+from worldmodels.core.devices import autocast, bf16_supported  # noqa: E402
+from worldmodels.memory.mdnrnn import MDNRNN, model_loss  # noqa: E402
+from worldmodels.memory.sampler import draw, sample_mixture  # noqa: E402
+from worldmodels.vision.vae import ConvVAE, vae_loss  # noqa: E402
 
 THESIS_STEPS = 10_000 * 500
 

@@ -9,9 +9,10 @@ is built, so `import envs` stays cheap.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
-from worldmodels.errors import UserError
+from envs.errors import GameError
 
 
 @dataclass(frozen=True)
@@ -52,13 +53,13 @@ ALIASES = {
 
 
 def canonical_game(name: str) -> str:
-    """The canonical name of a game, accepting the thesis's spellings; unknown names are a UserError."""
+    """The canonical name of a game, accepting the thesis's spellings; unknown names are a GameError."""
     if name in GAMES:
         return name
     if name in ALIASES:
         return ALIASES[name]
     known = ", ".join(list(GAMES) + list(ALIASES))
-    raise UserError(f"--game {name}: unknown game (expected one of {known})")
+    raise GameError(f"--game {name}: unknown game (expected one of {known})")
 
 
 def game_spec(name: str) -> GameSpec:
@@ -71,13 +72,13 @@ def make_env(game: str, frame_resize: int = 64, max_episode_steps: int | None = 
 
     `max_episode_steps` caps an episode (truncation); None keeps the game's default cap.
     """
-    import gymnasium as gym
+    import gymnasium as gym  # lazy: the simulators load only when a game is built, so `import envs` stays cheap
 
-    from envs.wrappers import ResizeFrame
+    from envs.wrappers import ResizeFrame  # lazy: it imports cv2 and gymnasium
 
     spec = game_spec(game)
     if not spec.pixels:
-        raise UserError(f"--game {spec.name}: make_env builds pixel games; Pommerman is a PettingZoo "
+        raise GameError(f"--game {spec.name}: make_env builds pixel games; Pommerman is a PettingZoo "
                         "env (envs.pommerman)")
     _register()
     steps = spec.max_episode_steps if max_episode_steps is None else max_episode_steps
@@ -86,9 +87,7 @@ def make_env(game: str, frame_resize: int = 64, max_episode_steps: int | None = 
 
 
 def _register() -> None:
-    import os
-
-    import gymnasium as gym
+    import gymnasium as gym  # lazy: as in make_env
 
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     if "WorldModels/DoomTakeCover-v0" not in gym.registry:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import resource
 import shutil
 import signal
 import tempfile
@@ -16,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs import engine_watchdog
-from worldmodels.errors import EngineCrash, UserError
+from envs.errors import EngineCrash, GameError
 
 # The engine's shared memory, a file in /dev/shm (10.7 MB in vizdoom 1.3.2 at 160x120, 10.8 MB at
 # 320x240), falls under the file-size limit (`ulimit -f`); below it the engine cannot start, and
@@ -62,7 +63,7 @@ class DoomTakeCover(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 35}
 
     def __init__(self, render_mode: str | None = None, resolution: str = "160x120"):
-        import vizdoom
+        import vizdoom  # lazy: the engine's binding loads only when a game is built
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"DoomTakeCover: render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -164,9 +165,7 @@ def _sigint_blocked():
 def _check_file_size_limit() -> None:
     """Refuse a file-size limit too small for the engine's shared memory, on which the binding
     would crash (SIGSEGV) instead of raising."""
-    import resource
-
     limit, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
     if limit != resource.RLIM_INFINITY and limit < ENGINE_FILE_SIZE:
-        raise UserError(f"/dev/shm: ViZDoom's engine needs a file-size limit (ulimit -f) of at least "
+        raise GameError(f"/dev/shm: ViZDoom's engine needs a file-size limit (ulimit -f) of at least "
                         f"{ENGINE_FILE_SIZE // 1024} KiB for its shared memory; it is {limit // 1024} KiB here")

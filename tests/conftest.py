@@ -52,6 +52,6 @@ def assert_same_arrays(a: dict, b: dict) -> None:
 def _release_stage_locks():
     """A stage run in the test's process keeps its folder's lock until the process ends; tests run many."""
     yield
-    from worldmodels.layout import release_locks
+    from worldmodels.core.layout import release_locks
 
     release_locks()

@@ -9,9 +9,9 @@ import zipfile
 import numpy as np
 import pytest
 
-from worldmodels import artefacts
-from worldmodels.artefacts import Field, atomic_write, load_npz, remove_temporaries, save_npz
-from worldmodels.errors import UserError
+from worldmodels.core import artefacts
+from worldmodels.core.artefacts import Field, atomic_write, load_npz, remove_temporaries, save_npz
+from worldmodels.core.errors import UserError
 
 SCHEMA = {"frames": Field(np.uint8, ("T+1", 4, 4, 3)), "actions": Field(np.float32, ("T", 2)),
           "seed": Field(np.int64, ())}

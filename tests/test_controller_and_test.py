@@ -15,12 +15,12 @@ import random_rollouts
 import test as test_stage
 import vision
 from tests.conftest import assert_same_arrays, interrupted_then_resumed
-from worldmodels import dream as dream_module
-from worldmodels.artefacts import load_npz
-from worldmodels.dream import dream_returns
-from worldmodels.errors import UserError
-from worldmodels.mdnrnn import MDNRNN
-from worldmodels.policy import act, controller_features, controller_output, controller_shape
+from worldmodels.control import dream as dream_module
+from worldmodels.control.dream import dream_returns
+from worldmodels.control.policy import act, controller_features, controller_output, controller_shape
+from worldmodels.core.artefacts import load_npz
+from worldmodels.core.errors import UserError
+from worldmodels.memory.mdnrnn import MDNRNN
 
 # --------------------------------------------------------------------------------- the controller
 

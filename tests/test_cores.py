@@ -2,7 +2,7 @@
 
 On some CPUs the last bits of a matrix product, a convolution or a Numba kernel depend on how many
 threads share it, so a stage's compute threads are chosen when it starts (`--cores`) and kept in its
-record for every resume (`worldmodels.layout.stage_threads`); only the worker processes follow a
+record for every resume (`worldmodels.core.layout.stage_threads`); only the worker processes follow a
 later `--cores`. A run interrupted on two cores and resumed on one gives the artefacts of an
 unbroken run on two.
 """
@@ -19,10 +19,10 @@ import model
 import random_rollouts
 import vision
 from tests.conftest import assert_same_arrays, interrupted_then_resumed
-from worldmodels.artefacts import load_npz
-from worldmodels.layout import prepare_stage, stage_dir, stage_threads
-from worldmodels.logs import read_log
-from worldmodels.settings import resolve
+from worldmodels.core.artefacts import load_npz
+from worldmodels.core.cli import resolve
+from worldmodels.core.layout import prepare_stage, stage_dir, stage_threads
+from worldmodels.core.logs import read_log
 
 SMOKE = ["--tag", "smoke/DoomTakeCover"]
 

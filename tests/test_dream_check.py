@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from worldmodels.dream_check import CheckRow, dream_survival, policy_actions, real_survival, verdict
-from worldmodels.mdnrnn import MDNRNN
+from worldmodels.memory.mdnrnn import MDNRNN
 
 
 def test_policy_actions_hold_the_buttons_they_name():

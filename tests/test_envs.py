@@ -10,9 +10,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from envs import GAMES, canonical_game, game_spec, make_env
+from envs.errors import GameError
 from envs.take_cover import DoomTakeCover
 from envs.wrappers import ResizeFrame
-from worldmodels.errors import UserError
 
 LEFT, RIGHT, NOTHING = np.array([1, 0]), np.array([0, 1]), np.array([0, 0])
 
@@ -50,7 +50,7 @@ def test_thesis_spellings_are_accepted(name):
 
 
 def test_unknown_game_names_the_flag():
-    with pytest.raises(UserError, match=r"--game Pong: unknown game"):
+    with pytest.raises(GameError, match=r"--game Pong: unknown game"):
         canonical_game("Pong")
 
 

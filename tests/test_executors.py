@@ -6,7 +6,7 @@ import os
 import signal
 from pathlib import Path
 
-from worldmodels.executors import InlineExecutor, ProcessExecutor, make_executor, resolve_cores
+from worldmodels.core.executors import InlineExecutor, ProcessExecutor, make_executor, resolve_cores
 
 
 def square(x: int) -> int:
@@ -49,8 +49,8 @@ def test_an_unreachable_cluster_fails_within_seconds_naming_the_address():
 
     import pytest
 
-    from worldmodels.errors import UserError
-    from worldmodels.executors import DaskExecutor
+    from worldmodels.core.errors import UserError
+    from worldmodels.core.executors import DaskExecutor
 
     pytest.importorskip("dask.distributed")
     start = time.monotonic()
@@ -63,7 +63,7 @@ def test_a_local_dask_cluster_gives_the_same_results(tmp_path):
     import pytest
 
     pytest.importorskip("dask.distributed")
-    from worldmodels.executors import DaskExecutor
+    from worldmodels.core.executors import DaskExecutor
 
     with DaskExecutor("local:2") as cluster:
         results = dict(cluster.map_unordered(square, list(range(12))))
@@ -85,7 +85,7 @@ def hang_once(args: tuple[int, str]) -> int:
 
 
 def test_stragglers_limit_is_a_timeout_or_a_multiple_of_the_median():
-    from worldmodels.executors import Stragglers
+    from worldmodels.core.executors import Stragglers
 
     assert Stragglers(timeout=2.5).limit([]) == 2.5
     assert Stragglers().limit([]) is None  # nothing measured yet: wait
@@ -96,7 +96,7 @@ def test_stragglers_limit_is_a_timeout_or_a_multiple_of_the_median():
 def test_a_straggler_is_resubmitted_and_the_first_copy_wins(tmp_path):
     import time
 
-    from worldmodels.executors import Stragglers
+    from worldmodels.core.executors import Stragglers
 
     marker = str(tmp_path / "marker")
     start = time.monotonic()
@@ -114,7 +114,7 @@ def test_a_dask_straggler_is_resubmitted(tmp_path):
     import pytest
 
     pytest.importorskip("dask.distributed")
-    from worldmodels.executors import DaskExecutor, Stragglers
+    from worldmodels.core.executors import DaskExecutor, Stragglers
 
     marker = str(tmp_path / "marker")
     with DaskExecutor("local:2", stragglers=Stragglers(timeout=1.0)) as cluster:
@@ -132,7 +132,7 @@ def test_a_sigterm_while_an_environment_is_built_waits_for_its_cleanup():
 
     script = """
 import os, signal, time
-from worldmodels import executors
+from worldmodels.core import executors
 signal.signal(signal.SIGTERM, executors._on_terminate)
 class Engine:
     def close(self):

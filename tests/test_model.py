@@ -12,11 +12,11 @@ import model as model_stage
 import random_rollouts
 import vision
 from tests.conftest import assert_same_arrays, interrupted_then_resumed
-from worldmodels.artefacts import load_npz
-from worldmodels.data import Episode, episode_batch
-from worldmodels.errors import UserError
-from worldmodels.mdn import mdn_nll
-from worldmodels.mdnrnn import MDNRNN, load_model, model_loss
+from worldmodels.core.artefacts import load_npz
+from worldmodels.core.errors import UserError
+from worldmodels.data.episodes import Episode, episode_batch
+from worldmodels.memory.mdn import mdn_nll
+from worldmodels.memory.mdnrnn import MDNRNN, load_model, model_loss
 
 SMOKE = ["--tag", "smoke/DoomTakeCover", "--cores", "1"]
 TINY = dict(hidden_dim=12, mixtures=3, memory_slots=7, memory_width=5, read_heads=2)
@@ -161,7 +161,7 @@ def test_rollouts_without_latents_are_refused(latents, tmp_path):
 
 
 def test_latents_of_the_wrong_size_are_named(latents, tmp_path):
-    from worldmodels.artefacts import save_npz
+    from worldmodels.core.artefacts import save_npz
 
     data_dir = fresh(latents, tmp_path)
     latent = next((data_dir / "DoomTakeCover" / "smoke-DoomTakeCover" / "vision" / "latents").glob("*.npz"))

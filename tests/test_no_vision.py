@@ -13,12 +13,14 @@ import model as model_stage
 import random_rollouts
 from envs.pommerman import FRAME_LAYOUT, PommeTeamCompetition, flatten_observation
 from tests.conftest import assert_same_arrays, interrupted_then_resumed
-from worldmodels import dnc_vs_lstm, state_frames
-from worldmodels.artefacts import load_npz, save_npz
-from worldmodels.data import Episode, episode_batch, load_frame_episode
-from worldmodels.errors import UserError
-from worldmodels.mdnrnn import MDNRNN, Prediction, build_model, load_model, model_loss
-from worldmodels.settings import resolve, to_dict
+from worldmodels import dnc_vs_lstm
+from worldmodels.core.artefacts import load_npz, save_npz
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import UserError
+from worldmodels.core.settings import to_dict
+from worldmodels.data import state_frames
+from worldmodels.data.episodes import Episode, episode_batch, load_frame_episode
+from worldmodels.memory.mdnrnn import MDNRNN, Prediction, build_model, load_model, model_loss
 
 LSTM_TAG, DNC_TAG = "smoke/no-vision/model-lstm", "smoke/no-vision/model-dnc"
 TINY = dict(hidden_dim=12, memory_slots=7, memory_width=5, read_heads=2, output="mse")

@@ -14,12 +14,14 @@ import vision
 from envs.pommerman import FRAME_LAYOUT, FRAME_SIZE
 from tests.conftest import assert_same_arrays, interrupted_then_resumed
 from worldmodels import state_reconstruction
-from worldmodels.artefacts import load_npz
-from worldmodels.dense_vision import AE_LOGVAR, DenseVision, states_to_tensor, tensor_to_states
-from worldmodels.errors import UserError
-from worldmodels.rollouts import play_random_game, rollout_ids
-from worldmodels.settings import resolve, to_dict
-from worldmodels.vae import ConvVAE, build_vision, load_vision, parameter_count, reparameterize, save_vision, vae_loss
+from worldmodels.core.artefacts import load_npz
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import UserError
+from worldmodels.core.settings import to_dict
+from worldmodels.data.rollouts import play_random_game, rollout_ids
+from worldmodels.vision.dense import AE_LOGVAR, DenseVision, states_to_tensor, tensor_to_states
+from worldmodels.vision.files import build_vision, load_vision, save_vision
+from worldmodels.vision.vae import ConvVAE, parameter_count, reparameterize, vae_loss
 
 SMOKE = ["--tag", "smoke/PommeTeamCompetition", "--cores", "1"]  # the dense VAE
 SMOKE_AE = ["--tag", "smoke/vision-ae/mdn-lstm", "--cores", "1"]  # the dense AE on the same rollouts
@@ -89,7 +91,7 @@ def test_the_ae_logvar_makes_a_sampled_z_its_code():
     for dtype in (torch.float32, torch.float64):
         z = reparameterize(mu.to(dtype), torch.full((6, 16), AE_LOGVAR, dtype=dtype), torch.Generator().manual_seed(1))
         assert torch.equal(z, mu.to(dtype))
-    # ... and so does the Model's sampling from stored latents (worldmodels/data.py's formula).
+    # ... and so does the Model's sampling from stored latents (worldmodels/data/episodes.py's formula).
     m, logvar = mu.numpy(), np.full((6, 16), AE_LOGVAR, np.float32)
     assert np.array_equal(m + np.exp(0.5 * logvar) * np.random.default_rng(0).standard_normal(m.shape, np.float32), m)
     assert np.isfinite(logvar).all()

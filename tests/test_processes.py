@@ -19,9 +19,9 @@ import pytest
 
 import random_rollouts
 from tests.conftest import ROOT
-from worldmodels import rollouts
-from worldmodels.errors import report_errors
-from worldmodels.rollouts import read_rollout
+from worldmodels.core.errors import report_errors
+from worldmodels.data import rollouts
+from worldmodels.data.rollouts import read_rollout
 
 pytestmark = pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs Linux's /proc")
 
@@ -148,7 +148,7 @@ def test_a_file_larger_than_the_file_size_limit_is_one_line_naming_it(tmp_path, 
     assert stage.returncode == 2, err
     [line] = messages(err)
     assert line.startswith(f"error: {tmp_path}") and line.split(": ")[1].endswith(too_large)
-    assert "File too large" in line or "ulimit -f" in line  # EFBIG, as worldmodels.artefacts words it
+    assert "File too large" in line or "ulimit -f" in line  # EFBIG, as worldmodels.core.artefacts words it
     assert_only_complete_files(tmp_path, 3)
     assert not list(tmp_path.rglob("*.gif"))
 
@@ -253,11 +253,12 @@ def test_a_workers_engine_killed_mid_run_gives_the_same_files(tmp_path, start_st
 
 
 def test_an_episode_whose_engine_crashes_is_replayed_once_with_a_fresh_engine(monkeypatch):
-    """Stages 4 and 5 (`worldmodels.agent.run_episode`): one crash replays the episode, two are one line."""
+    """Stages 4 and 5 (`worldmodels.control.agent.run_episode`): one crash replays the episode, two are
+    one line."""
     from types import SimpleNamespace
 
-    from worldmodels import agent
-    from worldmodels.errors import EngineCrash, UserError
+    from worldmodels.control import agent
+    from worldmodels.core.errors import EngineCrash, UserError
 
     built, closed, played = [], [], []
 
@@ -274,8 +275,8 @@ def test_an_episode_whose_engine_crashes_is_replayed_once_with_a_fresh_engine(mo
     monkeypatch.setattr(agent, "_WORKER", {})
     monkeypatch.setattr(agent, "play_episode", play)
     monkeypatch.setattr(agent, "closed_at_exit", lambda build: built.append(Env()) or built[-1])
-    monkeypatch.setattr("worldmodels.vae.load_vision", lambda path: (None, {}))
-    monkeypatch.setattr("worldmodels.mdnrnn.load_model", lambda path: (None, {}))
+    monkeypatch.setattr(agent, "load_vision", lambda path: (None, {}))
+    monkeypatch.setattr(agent, "load_model", lambda path: (None, {}))
     job = agent.EpisodeJob("vision.npz", "model.npz", SimpleNamespace(game="DoomTakeCover"), np.zeros(1, np.float32),
                            5, None)
     assert agent.run_episode(job).reward == 7.0

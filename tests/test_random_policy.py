@@ -7,7 +7,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from worldmodels.random_policy import RandomPolicy, generate_action
+from worldmodels.data.random_policy import RandomPolicy, generate_action
 
 DOOM = dict(low=[0, 0], high=[1, 1])
 CAR = dict(low=[-1, 0, 0], high=[1, 1, 1])

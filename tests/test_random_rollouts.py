@@ -15,10 +15,10 @@ import pytest
 
 import random_rollouts
 from tests.conftest import ROOT
-from worldmodels.artefacts import load_npz
-from worldmodels.errors import UserError
-from worldmodels.logs import read_log
-from worldmodels.rollouts import read_rollout
+from worldmodels.core.artefacts import load_npz
+from worldmodels.core.errors import UserError
+from worldmodels.core.logs import read_log
+from worldmodels.data.rollouts import read_rollout
 
 SMOKE = ["--tag", "smoke/DoomTakeCover", "--cores", "1"]
 
@@ -213,7 +213,7 @@ def test_a_full_disk_stops_with_one_line_and_keeps_complete_files(tmp_path, monk
     import errno
     import os
 
-    from worldmodels import artefacts
+    from worldmodels.core import artefacts
 
     data_dir = tmp_path / "full"
     run(data_dir, "--num_rollouts", "2")

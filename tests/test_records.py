@@ -1,4 +1,4 @@
-"""The stage record (`worldmodels.records`): a stage is complete only for its settings and inputs.
+"""The stage record (`worldmodels.core.records`): a stage is complete only for its settings and inputs.
 
 The runner's cases start from one smoke pipeline (a module fixture) copied with its timestamps, and
 change a user's tag file (`--tag PATH.toml`), an upstream artefact or a sidecar the way a user or a
@@ -18,13 +18,14 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT
-from worldmodels import records, run
-from worldmodels.artefacts import load_npz, save_npz
-from worldmodels.errors import UserError
-from worldmodels.layout import lock_path, prepare_stage, release_locks, stage_dir
-from worldmodels.logs import CSVLog, read_log
-from worldmodels.records import Inputs
-from worldmodels.settings import resolve
+from worldmodels import run
+from worldmodels.core import records
+from worldmodels.core.artefacts import load_npz, save_npz
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import UserError
+from worldmodels.core.layout import lock_path, prepare_stage, release_locks, stage_dir
+from worldmodels.core.logs import CSVLog, read_log
+from worldmodels.core.records import Inputs
 
 GAME = "DoomTakeCover"
 EXPERIMENT = "mine"
@@ -231,7 +232,7 @@ def test_a_second_copy_of_a_stage_is_refused_and_a_dead_holders_lock_taken_over(
         import sys, time
         sys.path.insert(0, {str(ROOT)!r})
         from pathlib import Path
-        from worldmodels.layout import lock_stage
+        from worldmodels.core.layout import lock_stage
         lock_stage(Path({str(target)!r}))
         print("locked", flush=True)
         time.sleep(60)

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from worldmodels import dnc_vs_lstm, run, tags
-from worldmodels.artefacts import load_npz, save_npz
-from worldmodels.errors import UserError
-from worldmodels.settings import STAGES
+from worldmodels import dnc_vs_lstm, run
+from worldmodels.core import tags
+from worldmodels.core.artefacts import load_npz, save_npz
+from worldmodels.core.errors import UserError
+from worldmodels.core.settings import STAGES
 
 
 def test_run_goes_through_the_built_stages_and_skips_complete_ones(tmp_path, capsys):

@@ -9,9 +9,10 @@ import sys
 import pytest
 
 from tests.conftest import ROOT
-from worldmodels import tags
-from worldmodels.errors import UserError
-from worldmodels.settings import SETTINGS, RolloutSettings, identity, resolve
+from worldmodels.core import tags
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import USER_ERRORS, UserError
+from worldmodels.core.settings import SETTINGS, RolloutSettings, identity
 
 THESIS_TAGS = ["cr0/mdn-lstm", "dtc/mdn-lstm", "dtc/mdn-dnc", "dtc/mdn-lstm-1epoch", "ptc/mdn-lstm",
                "ptc/vision-ae/mdn-lstm", "ptc/vision-ae/mdn-lstm-simpleagent",
@@ -155,7 +156,7 @@ def test_a_tag_cannot_escape_the_tag_folder():
     (["--game", "Pong"], "--game Pong: unknown game"),
 ])
 def test_bad_flag_values_name_the_flag(argv, message):
-    with pytest.raises(UserError, match=message):
+    with pytest.raises(USER_ERRORS, match=message):  # a bad game is the games' own GameError
         resolve("model", argv)
 
 
@@ -241,9 +242,9 @@ def test_identity_leaves_out_run_time_settings():
 
 
 def test_a_setting_missing_from_an_older_record_counts_as_its_default(tmp_path):
-    from worldmodels.artefacts import write_json
-    from worldmodels.layout import prepare_stage, recorded_settings_agree, stage_dir
-    from worldmodels.settings import to_dict
+    from worldmodels.core.artefacts import write_json
+    from worldmodels.core.layout import prepare_stage, recorded_settings_agree, stage_dir
+    from worldmodels.core.settings import to_dict
 
     def record_without_length_pool(argv):
         settings = resolve("model", ["--data_dir", str(tmp_path), *argv])

@@ -23,14 +23,25 @@ import test as test_stage
 from envs.pommerman import PommeTeamCompetition, SimpleAgent
 from envs.pommerman.constants import Result
 from tests.conftest import ROOT, assert_same_arrays, interrupted_then_resumed
-from worldmodels import seeding, tags, team, team_stages
-from worldmodels.artefacts import load_npz
-from worldmodels.cmaes import CMAES
-from worldmodels.errors import UserError
-from worldmodels.logs import read_log
-from worldmodels.mdnrnn import MDNRNN
-from worldmodels.settings import resolve
-from worldmodels.team import LOSS, TIE, WIN, GameResult, TeamJob, play_team_game, tally, team_shape, trial_setup
+from worldmodels.control.cmaes import CMAES
+from worldmodels.core import seeding, tags
+from worldmodels.core.artefacts import load_npz
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import UserError
+from worldmodels.core.logs import read_log
+from worldmodels.memory.mdnrnn import MDNRNN
+from worldmodels.pommerman import team, team_stages
+from worldmodels.pommerman.team import (
+    LOSS,
+    TIE,
+    WIN,
+    GameResult,
+    TeamJob,
+    play_team_game,
+    tally,
+    team_shape,
+    trial_setup,
+)
 
 Z, H = 3, 4  # the stand-ins' sizes: 6 x (375 + 4 + 4) + 6 = 2,304 parameters per member
 SMOKE = ["--tag", "smoke/PommeTeamCompetition", "--cores", "1"]
@@ -67,7 +78,7 @@ def stand_ins():
     outlives the test's `monkeypatch.undo()`)."""
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(team, "load_agent_models", stand_in_models)
-        # No Vision or Model files to record as the stages' inputs (`worldmodels.records`).
+        # No Vision or Model files to record as the stages' inputs (`worldmodels.core.records`).
         patch.setattr(team_stages, "agent_inputs", lambda settings: {})
         patch.setattr(test_stage, "inputs", lambda settings: {})
         yield stand_in_models("", "")
@@ -417,11 +428,11 @@ def write_agent_files(data_dir) -> None:
     """A small dense AE and MDN-LSTM written as the Vision's and Model's files of the smoke tag."""
     import dataclasses
 
-    from worldmodels.artefacts import save_npz
-    from worldmodels.checkpoints import module_arrays
-    from worldmodels.mdnrnn import build_model
-    from worldmodels.settings import ModelSettings, VisionSettings
-    from worldmodels.vae import build_vision, save_vision
+    from worldmodels.core.artefacts import save_npz
+    from worldmodels.core.checkpoints import module_arrays
+    from worldmodels.core.settings import ModelSettings, VisionSettings
+    from worldmodels.memory.mdnrnn import build_model
+    from worldmodels.vision.files import build_vision, save_vision
 
     folder = data_dir / "PommeTeamCompetition" / "smoke-PommeTeamCompetition"
     torch.manual_seed(0)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from worldmodels.mdn import MDNHead, Mixture, apply_temperature, mdn_nll
-from worldmodels.sampler import draw, sample_mixture
-from worldmodels.vae import ConvVAE, frames_to_tensor, parameter_count, tensor_to_frames, vae_loss
+from worldmodels.memory.mdn import MDNHead, Mixture, apply_temperature, mdn_nll
+from worldmodels.memory.sampler import draw, sample_mixture
+from worldmodels.vision.vae import ConvVAE, frames_to_tensor, parameter_count, tensor_to_frames, vae_loss
 
 # ---------------------------------------------------------------------------------------- ConvVAE
 

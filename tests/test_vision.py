@@ -8,11 +8,11 @@ import pytest
 import random_rollouts
 import vision
 from tests.conftest import assert_same_arrays, interrupted_then_resumed
-from worldmodels.artefacts import load_npz
-from worldmodels.data import FrameStream
-from worldmodels.errors import UserError
-from worldmodels.rollouts import rollout_ids
-from worldmodels.vae import load_vision
+from worldmodels.core.artefacts import load_npz
+from worldmodels.core.errors import UserError
+from worldmodels.data.episodes import FrameStream
+from worldmodels.data.rollouts import rollout_ids
+from worldmodels.vision.files import load_vision
 
 SMOKE = ["--tag", "smoke/DoomTakeCover", "--cores", "1"]
 

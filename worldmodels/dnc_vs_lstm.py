@@ -12,7 +12,7 @@ Writes  DATA_DIR/PommeTeamCompetition/EXPERIMENT/test/ (EXPERIMENT: the --tag's,
 were (Algorithm 1, four rollouts per game, one per agent's view) with seeds no training rollout
 uses. Along each rollout both Models get the real [s_t, a_t] (their state carried from step to
 step) and their prediction of s_{t+1} is decoded (unscaled, rounded to a possible value) and compared with
-the real s_{t+1}, part by part (`worldmodels.state_frames`): position, position matches board,
+the real s_{t+1}, part by part (`worldmodels.data.state_frames`): position, position matches board,
 ammo, blast strength, can kick, teammate, enemies, bomb blast, bomb life, alive. The random column
 is the exact expected share of a guess drawing every integer uniformly from its possible values.
 
@@ -38,19 +38,19 @@ from tqdm import tqdm
 
 from envs import canonical_game
 from envs.pommerman.constants import NUM_ACTIONS
-from worldmodels import records, seeding, tags
-from worldmodels.artefacts import atomic_write, read_json, write_json
-from worldmodels.data import Episode, episode_batch, one_hot_actions
-from worldmodels.devices import set_threads, torch_device
-from worldmodels.errors import UserError, report_errors
-from worldmodels.executors import make_executor, resolve_cores
-from worldmodels.layout import experiment_dir
-from worldmodels.mdnrnn import MODEL_FILE, load_model
-from worldmodels.plots import plot_bars
-from worldmodels.records import Inputs
-from worldmodels.rollouts import play_random_game
-from worldmodels.settings import build_parser, identity, setting, validate
-from worldmodels.state_frames import PARTS, decode, part_correct, random_expectation, value_share
+from worldmodels.core import records, seeding, tags
+from worldmodels.core.artefacts import atomic_write, read_json, write_json
+from worldmodels.core.devices import set_threads, torch_device
+from worldmodels.core.errors import UserError, report_errors
+from worldmodels.core.executors import make_executor, resolve_cores
+from worldmodels.core.layout import experiment_dir
+from worldmodels.core.plots import plot_bars
+from worldmodels.core.records import Inputs
+from worldmodels.core.settings import build_parser, identity, setting, validate
+from worldmodels.data.episodes import Episode, episode_batch, one_hot_actions
+from worldmodels.data.rollouts import play_random_game
+from worldmodels.data.state_frames import PARTS, decode, part_correct, random_expectation, value_share
+from worldmodels.memory.mdnrnn import MODEL_FILE, load_model
 
 GAME = "PommeTeamCompetition"
 FRESH = 10  # seeding.TEST sub-key of this test's games (test.py uses 0 and 1)
@@ -251,7 +251,7 @@ def results_path(settings: DncVsLstmSettings) -> Path:
 
 
 def model_inputs(settings: DncVsLstmSettings) -> dict[str, Inputs]:
-    """The two Models the test reads (`worldmodels.records`)."""
+    """The two Models the test reads (`worldmodels.core.records`)."""
     return {f"the {kind.upper()} Model": Inputs(path.parent, (path.name,))
             for kind, path in model_paths(settings).items()}
 

@@ -3,10 +3,10 @@
 Before a controller is evolved inside the Model (thesis 3.1.4), play a few open-loop policies
 (stand still, always left, always right, and Algorithm 1's random policy) both in the dream and in
 the real environment, and compare how long each survives. A Model that is trained too little
-overstates survival several-fold or ranks the policies differently, and CMA-ES then exploits it
-(thesis 5.2.2; MEASURED.md: after 20 epochs standing still survived 951 dream steps against 163 real
-ones). controller.py prints this table before its first generation and writes `dream_check.csv`
-(`--dream_check N` episodes per policy, 0 to skip);
+overstates survival several-fold or ranks the policies differently (a Take Cover Model of 20 epochs
+let standing still survive 951 dream steps against 163 real ones), and CMA-ES then exploits it
+(thesis 5.2.2; README, "Results so far"). controller.py prints this table before its first
+generation and writes `dream_check.csv` (`--dream_check N` episodes per policy, 0 to skip);
 
     python -m worldmodels.dream_check --tag dtc-quick/mdn-lstm
 
@@ -21,9 +21,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from envs import game_spec
-from worldmodels import seeding
-from worldmodels.random_policy import RandomPolicy
+from envs import game_spec, make_env
+from worldmodels.control.dream import dream, first_latents
+from worldmodels.core import seeding
+from worldmodels.core.artefacts import atomic_write
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import UserError, report_errors
+from worldmodels.core.executors import closed_at_exit, make_executor, replayed_after_a_crash
+from worldmodels.core.layout import stage_dir
+from worldmodels.data.random_policy import RandomPolicy
+from worldmodels.memory.mdnrnn import MODEL_FILE, load_model
 
 CSV = "dream_check.csv"
 # Key of the draws, under seeding.CONTROLLER: far from the generations' keys.
@@ -57,9 +64,6 @@ _ENVS: dict[tuple, object] = {}
 
 def real_survival(job: tuple[str, str, int, int | None]) -> int:
     """Task: steps survived by an open-loop policy in the real game, `job` = (game, policy, seed, cap)."""
-    from envs import make_env
-    from worldmodels.executors import closed_at_exit, replayed_after_a_crash
-
     game, policy, seed, cap = job
     steps = cap or game_spec(game).max_episode_steps
     actions = policy_actions(game, policy, steps, np.random.default_rng(seed))
@@ -87,8 +91,6 @@ def dream_survival(model, z0: np.ndarray, actions: np.ndarray, temperature: floa
                    rng: np.random.Generator) -> np.ndarray:
     """Steps (B,) each dream of `actions` (T, B, A) from `z0` (B, z) survives (counting the step whose
     done probability passes `done_threshold`, as the controller's dream reward does)."""
-    from worldmodels.dream import dream
-
     _, alive = dream(model, z0, actions, temperature, rng, done_threshold)
     return alive[1:].sum(0)
 
@@ -152,8 +154,6 @@ def format_rows(rows: list[CheckRow]) -> str:
 
 
 def write_csv(path, rows: list[CheckRow]) -> None:
-    from worldmodels.artefacts import atomic_write
-
     text = "policy,dream_mean,dream_std,real_mean,real_std,ratio\n" + "".join(
         f"{r.policy},{r.dream_mean:.2f},{r.dream_std:.2f},{r.real_mean:.2f},{r.real_std:.2f},{r.ratio:.3f}\n"
         for r in rows)
@@ -164,8 +164,6 @@ def write_csv(path, rows: list[CheckRow]) -> None:
 def run(settings, model, starts: np.ndarray) -> list[CheckRow]:
     """The check with a controller's settings (`--dream_check` episodes per policy), printed with its
     verdict."""
-    from worldmodels.executors import make_executor
-
     episodes = settings.dream_check
     with make_executor(settings.cores, len(policy_names(settings.game)) * episodes) as executor:
         rows = check(model, settings.game, starts, executor, episodes, settings.dream_max_len, settings.temperature,
@@ -179,12 +177,6 @@ def run(settings, model, starts: np.ndarray) -> list[CheckRow]:
 
 def main(argv: list[str] | None = None) -> list[CheckRow]:
     """`python -m worldmodels.dream_check --tag TAG [controller flags, --dream_check N episodes]`."""
-
-    from worldmodels.errors import UserError
-    from worldmodels.layout import stage_dir
-    from worldmodels.mdnrnn import MODEL_FILE, load_model
-    from worldmodels.settings import resolve
-
     settings = resolve("controller", argv, __doc__)
     if settings.dream_check < 1:
         raise UserError(f"--dream_check {settings.dream_check}: give the episodes per policy (at least 1)")
@@ -194,12 +186,8 @@ def main(argv: list[str] | None = None) -> list[CheckRow]:
     model, model_settings = load_model(str(path))
     if not model_settings["predict_done"]:
         raise UserError(f"{path}: the dream check needs a Model trained with --predict_done")
-    from worldmodels.dream import first_latents
-
     return run(settings, model, first_latents(settings, model_settings["z_dim"]))
 
 
 if __name__ == "__main__":
-    from worldmodels.errors import report_errors
-
     report_errors(main)(sys.argv[1:])

@@ -26,11 +26,12 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
-from worldmodels import tags
-from worldmodels.artefacts import remove_temporaries
-from worldmodels.errors import UserError, report_errors
-from worldmodels.layout import is_shared, lock_stage, release_locks, stage_dir
-from worldmodels.settings import STAGES, resolve
+from worldmodels.core import tags
+from worldmodels.core.artefacts import remove_temporaries
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import UserError, report_errors
+from worldmodels.core.layout import is_shared, lock_stage, release_locks, stage_dir
+from worldmodels.core.settings import STAGES
 
 ROOT = Path(__file__).resolve().parents[1]
 SECTIONS = {"random_rollouts": "3.1.1", "vision": "3.1.2", "model": "3.1.3", "controller": "3.1.4",
@@ -46,6 +47,8 @@ def load_stage(stage: str) -> ModuleType | None:
         return None
     name = f"_stage_{stage}"  # not the script's own name: `test` would shadow the standard library's
     if name not in sys.modules:
+        # By its file: the scripts are a checkout's, not installed modules (`test` and `model` are no
+        # names to install; `test` would shadow the standard library's).
         spec = importlib.util.spec_from_file_location(name, path)
         module = importlib.util.module_from_spec(spec)
         sys.modules[name] = module
@@ -54,10 +57,10 @@ def load_stage(stage: str) -> ModuleType | None:
 
 
 def run_stage(tag: str, stage: str, flags: list[str], label: str | None = None) -> bool:
-    """Run one stage of `tag` unless it is complete for its settings and inputs (`worldmodels.records`);
-    False if its script is not built. A complete stage whose plots or GIFs are missing gets them
-    written again from its artefacts; a stage whose outputs were made from other settings or inputs
-    starts over (`--no_resume`), saying why."""
+    """Run one stage of `tag` unless it is complete for its settings and inputs
+    (`worldmodels.core.records`); False if its script is not built. A complete stage whose plots or
+    GIFs are missing gets them written again from its artefacts; a stage whose outputs were made from
+    other settings or inputs starts over (`--no_resume`), saying why."""
     module = load_stage(stage)
     if module is None:
         return False
@@ -126,7 +129,7 @@ def flags_taken(accepted: set[str], flags: list[str]) -> tuple[list[str], list[s
 def run_evaluation(tag: str, name: str, step_flags: list[str], flags: list[str]) -> None:
     """Run an evaluation (`worldmodels.NAME`) of `tag` after the other tags' stages it reads, unless its
     results are complete; either way its table is printed."""
-    module = importlib.import_module(f"worldmodels.{name}")
+    module = importlib.import_module(f"worldmodels.{name}")  # a program, by its name in the tag's pipeline
     taken, others = flags_taken(module.FLAGS, flags)
     argv = ["--tag", tag, *step_flags, *taken]  # the flags given here last, so they override the tag's
     for other, stage in module.needs(argv):

@@ -6,8 +6,8 @@ original state" (5.3). Here `--games` fresh random games (100; each game is four
 agent's view, as in 4.3.1.1) are played as stage 1 plays them (Algorithm 1, the cap of the Vision's
 rollouts), with seeds that no rollout of stage 1 uses. Every frame of every view is encoded to its
 mean z, decoded and rounded back to integers, and a part of the frame counts as reconstructed when
-all its values equal the original's (`worldmodels.state_frames.part_correct`, the comparison of the
-dnc-vs-lstm test). Table 5.3's parts come first (position: both coordinates; ammo; teammate), then
+all its values equal the original's (`worldmodels.data.state_frames.part_correct`, the comparison of
+the dnc-vs-lstm test). Table 5.3's parts come first (position: both coordinates; ammo; teammate), then
 the other parts that thesis 4.3.2.2 scores. Beside them, a baseline: the share of frames whose part
 equals the part's most common value (a Vision that always output it would score that).
 
@@ -34,17 +34,18 @@ import numpy as np
 import torch
 
 from envs.pommerman import FRAME_LAYOUT
-from worldmodels import records, seeding
-from worldmodels.artefacts import atomic_write, read_json, write_json
-from worldmodels.errors import UserError, report_errors
-from worldmodels.layout import stage_dir, upstream_settings
-from worldmodels.plots import plot_bars
-from worldmodels.records import Inputs
-from worldmodels.rollouts import play_random_game
-from worldmodels.settings import VisionSettings, resolve
-from worldmodels.state_frames import PARTS as SCORED_PARTS
-from worldmodels.state_frames import part_correct
-from worldmodels.vae import VISION_FILE, encode_frames, load_vision
+from worldmodels.core import records, seeding
+from worldmodels.core.artefacts import atomic_write, read_json, write_json
+from worldmodels.core.cli import resolve
+from worldmodels.core.errors import UserError, report_errors
+from worldmodels.core.layout import stage_dir, upstream_settings
+from worldmodels.core.plots import plot_bars
+from worldmodels.core.records import Inputs
+from worldmodels.core.settings import VisionSettings
+from worldmodels.data.rollouts import play_random_game
+from worldmodels.data.state_frames import PARTS as SCORED_PARTS
+from worldmodels.data.state_frames import part_correct
+from worldmodels.vision.files import VISION_FILE, encode_frames, load_vision
 
 TABLE_5_3 = {"position": {"vae": 0.47, "ae": 0.62}, "ammo": {"vae": 0.52, "ae": 0.64},
              "teammate": {"vae": 0.82, "ae": 0.75}}  # the thesis's shares, VAE and AE
@@ -153,7 +154,7 @@ def needs(argv: list[str]) -> list[tuple[str, str]]:
 
 
 def vision_inputs(compared) -> dict[str, Inputs]:
-    """The Visions the test reads, in order (`worldmodels.records`)."""
+    """The Visions the test reads, in order (`worldmodels.core.records`)."""
     return {f"Vision {i + 1} ({settings.tag or settings.experiment_name})":
             Inputs(stage_dir(settings, "vision"), (VISION_FILE,)) for i, settings in enumerate(compared)}
 

@@ -9,10 +9,10 @@ shifted Schaffer function (A.2), each a check that the component works, with the
 A.1 (`mdn`): y ~ U[0, 1) (500 points), x = sin(2 pi y) + 0.2 U[0, 1) cos(2 pi y + 2) (eqs. A.1, A.2),
 a one-to-many mapping from x to y. A feedforward network trained with MSE learns the conditional
 mean of y (Figure A.2), which lies between the branches; the same network with the project's MDN
-head (`worldmodels.mdn`), trained on the negative log-likelihood and sampled with the project's
-sampler (`worldmodels.sampler`), puts its samples on the branches (Figure A.3). The losses are
-compared as NLLs per point in the units of y: the MSE fit as a Gaussian with the variance of its
-residuals, N(y; f(x), MSE), against the mixture. Writes `figure_a1_data.png`, `figure_a2_mse.png`,
+head (`worldmodels.memory.mdn`), trained on the negative log-likelihood and sampled with the
+project's sampler (`worldmodels.memory.sampler`), puts its samples on the branches (Figure A.3). The
+losses are compared as NLLs per point in the units of y: the MSE fit as a Gaussian with the variance
+of its residuals, N(y; f(x), MSE), against the mixture. Writes `figure_a1_data.png`, `figure_a2_mse.png`,
 `figure_a3_mdn.png` and `mdn_toy.json`.
 
 A.2 (`cmaes`): f(x, y) = 0.5 + (sin^2[(x-10)^2 - (y-10)^2] - 0.5) / [1 + 0.001((x-10)^2 + (y-10)^2)]^2
@@ -33,9 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodels.artefacts import atomic_write
-from worldmodels.cmaes import CMAES
-from worldmodels.errors import report_errors
+from worldmodels.control.cmaes import CMAES
+from worldmodels.core.artefacts import atomic_write
+from worldmodels.core.errors import report_errors
+from worldmodels.memory.sampler import draw, sample_mixture
 
 SOLUTION = np.array([10.0, 10.0])  # the optimum of the shifted Schaffer function (eq. A.3)
 
@@ -160,10 +161,10 @@ def fit_mse_and_mdn(x: np.ndarray, y: np.ndarray, seed: int = 0, steps: int = 30
     (the mixture's NLL per point), `mse_net`, `mdn_net` (the torch modules) and `scale`
     (x_mean, x_std, y_mean, y_std).
     """
-    import torch
-    from torch import nn
+    import torch  # lazy: torch (seconds to import) is for the MDN toy only, not the CMA-ES one
+    from torch import nn  # lazy: as torch
 
-    from worldmodels.mdn import MDNHead, mdn_nll
+    from worldmodels.memory.mdn import MDNHead, mdn_nll  # lazy: it imports torch
 
     x_mean, x_std, y_mean, y_std = x.mean(), x.std(), y.mean(), y.std()
     inputs = torch.as_tensor((x - x_mean) / x_std, dtype=torch.float32)[:, None]   # (N, 1)
@@ -198,7 +199,7 @@ def fit_mse_and_mdn(x: np.ndarray, y: np.ndarray, seed: int = 0, steps: int = 30
 
 def predict_mse(fit: dict, x: np.ndarray) -> np.ndarray:
     """The MSE network's prediction of y at `x` (N,) -> (N,)."""
-    import torch
+    import torch  # lazy: as in fit_mse_and_mdn
 
     x_mean, x_std, y_mean, y_std = fit["scale"]
     with torch.no_grad():
@@ -208,9 +209,7 @@ def predict_mse(fit: dict, x: np.ndarray) -> np.ndarray:
 
 def sample_mdn(fit: dict, x: np.ndarray, rng: np.random.Generator, temperature: float = 1.0) -> np.ndarray:
     """One sample of y from the mixture at each `x` (N,) -> (N,), with the project's sampler."""
-    import torch
-
-    from worldmodels.sampler import draw, sample_mixture
+    import torch  # lazy: as in fit_mse_and_mdn
 
     x_mean, x_std, y_mean, y_std = fit["scale"]
     with torch.no_grad():
@@ -253,10 +252,10 @@ def mdn_toy(out: Path, seed: int = 0, steps: int = 3000, data: str = "thesis", p
 # -- helpers and the command line --------------------------------------------------------------------
 
 def _pyplot():
-    import matplotlib
+    import matplotlib  # lazy: matplotlib loads only when a figure is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: after choosing the Agg backend
 
     return plt
 

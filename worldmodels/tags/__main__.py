@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from worldmodels.errors import report_errors
-from worldmodels.tags import SECTIONS, load, names
+from worldmodels.core.errors import report_errors
+from worldmodels.core.tags import SECTIONS, load, names
 
 
 @report_errors

@@ -3,6 +3,9 @@
 From a real first latent, feed actions to the MDN-RNN, sample z_{t+1} from its mixture with the
 Numba sampler (Algorithm 2, with temperature) and feed it back, until the done head says the
 episode ended or a step cap is reached. A batch of dreams steps together.
+
+The dream is where the controller trains and it calls the policy, so it lives in `control` beside
+it (in `memory` it would close a circle, memory -> control -> memory).
 """
 
 from __future__ import annotations
@@ -11,11 +14,12 @@ import numpy as np
 import torch
 
 from envs import game_spec
-from worldmodels.data import load_episode
-from worldmodels.errors import UserError
-from worldmodels.layout import stage_dir
-from worldmodels.rollouts import rollout_ids, rollout_path
-from worldmodels.sampler import draw, sample_mixture
+from worldmodels.control.policy import act, controller_features
+from worldmodels.core.errors import UserError
+from worldmodels.core.layout import stage_dir
+from worldmodels.data.episodes import load_episode
+from worldmodels.data.rollouts import rollout_ids, rollout_path
+from worldmodels.memory.sampler import draw, sample_mixture
 
 
 def first_latents(settings, z_dim: int) -> np.ndarray:
@@ -104,8 +108,6 @@ def dream_returns(model, shape, params: np.ndarray, z0: np.ndarray, max_steps: i
     `COMPACT_SHARE`), so a generation costs about what its living episodes cost. With `record`, also
     returns the latents (T+1, z) of episode 0.
     """
-    from worldmodels.policy import act, controller_features
-
     device = next(model.parameters()).device
     B, z_dim = len(params), z0.shape[1]
     returns = np.zeros(B, np.float32)

@@ -14,7 +14,6 @@ task carries its own seeds. One slow or hung machine then no longer holds up a g
 
 from __future__ import annotations
 
-import atexit
 import concurrent.futures as cf
 import contextlib
 import multiprocessing
@@ -28,7 +27,8 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
-from worldmodels.errors import EngineCrash, UserError
+from worldmodels.core.cleanups import at_exit, run_cleanups
+from worldmodels.core.errors import EngineCrash, UserError
 
 # One BLAS/OpenMP thread per worker: the parallelism is across workers (thesis 3.1.1).
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
@@ -44,26 +44,6 @@ def available_cores() -> int:
 def resolve_cores(cores: int) -> int:
     """`--cores N`: N workers, 0 meaning all available cores."""
     return available_cores() if cores == 0 else cores
-
-
-_CLEANUPS: list[Callable[[], None]] = []
-
-
-def at_exit(cleanup: Callable[[], None]) -> None:
-    """Run `cleanup` when this process ends, normally or (in a worker) by SIGTERM from the parent.
-
-    Environments register their `close` here: ViZDoom's engine is a process of its own that
-    outlives a worker that dies without closing it.
-    """
-    if not _CLEANUPS:
-        atexit.register(run_cleanups)
-    _CLEANUPS.append(cleanup)
-
-
-def run_cleanups() -> None:
-    while _CLEANUPS:
-        with contextlib.suppress(Exception):
-            _CLEANUPS.pop()()
 
 
 _HOLDING = 0
@@ -138,7 +118,7 @@ def _init_worker(parent: int) -> None:
     signal.signal(signal.SIGTERM, _on_terminate)
     threading.Thread(target=_exit_with, args=(parent,), name="exit-with-parent", daemon=True).start()
     try:
-        import torch
+        import torch  # lazy: the executors need no torch themselves; a worker's tasks may
 
         torch.set_num_threads(1)
     except ImportError:
@@ -325,7 +305,7 @@ class DaskExecutor:
     def __init__(self, address: str, connect_timeout: float = 10.0, stragglers: Stragglers | None = None):
         self.stragglers = stragglers
         try:
-            from dask.distributed import Client, LocalCluster
+            from dask.distributed import Client, LocalCluster  # lazy: dask is optional (the cluster extra)
         except ImportError as error:
             raise UserError(f"--cluster {address}: needs Dask; pip install -e \".[cluster]\"") from error
         self.cluster = None
@@ -345,7 +325,7 @@ class DaskExecutor:
         self.workers = max(1, len(self.client.scheduler_info()["workers"]))
 
     def map_unordered(self, fn: Callable, tasks: Iterable) -> Iterator[tuple[int, Any]]:
-        from dask.distributed import as_completed, wait
+        from dask.distributed import as_completed, wait  # lazy: dask is optional (the cluster extra)
 
         if self.stragglers is None:
             futures = {self.client.submit(fn, task, pure=False): index for index, task in enumerate(tasks)}

@@ -1,4 +1,5 @@
-"""Random rollouts on disk: one `rollout_NNNNNN.npz` per episode (thesis 3.1.1, CONTRACT.md).
+"""Random rollouts on disk: one `rollout_NNNNNN.npz` per episode (thesis 3.1.1; its keys are
+`rollout_schema`'s, docs/stages.md, Stage 1).
 
 `collect_rollout` is the task a worker runs for one rollout id: it keeps a complete file that
 matches the settings, and otherwise plays the episode with Algorithm 1 and writes the file
@@ -14,11 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodels import seeding
-from worldmodels.artefacts import Field, array_headers, load_npz, save_npz
-from worldmodels.errors import UserError
-from worldmodels.executors import replayed_after_a_crash
-from worldmodels.random_policy import RandomPolicy
+from envs import game_spec, make_env
+from envs.pommerman import FRAME_SIZE, PommeTeamCompetition, flatten_observation
+from worldmodels.core import seeding
+from worldmodels.core.artefacts import Field, array_headers, load_npz, save_npz
+from worldmodels.core.errors import UserError
+from worldmodels.core.executors import closed_at_exit, replayed_after_a_crash
+from worldmodels.data.random_policy import RandomPolicy
 
 
 def rollout_schema(frame_size: int, action_dim: int) -> dict[str, Field]:
@@ -34,8 +37,6 @@ def rollout_schema(frame_size: int, action_dim: int) -> dict[str, Field]:
 
 def state_rollout_schema() -> dict[str, Field]:
     """The keys of a Pommerman rollout file: the flattened 375-value state instead of frames."""
-    from envs.pommerman import FRAME_SIZE
-
     return {
         "states": Field(np.uint8, ("T+1", FRAME_SIZE)),
         "actions": Field(np.float32, ("T", 1)),
@@ -95,10 +96,7 @@ def _env(game: str, frame_resize: int, max_episode_steps: int):
     """One environment per worker process and configuration, reused across rollouts."""
     key = (game, frame_resize, max_episode_steps)
     if key not in _ENVS:
-        import cv2
-
-        from envs import make_env
-        from worldmodels.executors import closed_at_exit
+        import cv2  # lazy: only the workers of a pixel game resize frames
 
         cv2.setNumThreads(1)
         _ENVS[key] = closed_at_exit(lambda: make_env(game, frame_resize, max_episode_steps))
@@ -141,8 +139,6 @@ def read_rollout(path: str | Path, frame_size: int, action_dim: int) -> dict:
 
 def collect_rollout(job: RolloutJob) -> RolloutResult:
     """Keep rollout `job.rollout_id` if a complete file with these settings exists, else make it."""
-    from envs import game_spec
-
     spec = game_spec(job.game)
     path = Path(job.path)
     reason = ""
@@ -212,8 +208,6 @@ AGENTS_PER_GAME = 4
 def play_pommerman_game(env, policies: list[RandomPolicy], env_seed: int) -> list[dict[str, np.ndarray]]:
     """One game, as four rollouts: each agent's view (its flattened observation, thesis 4.3.1.2),
     its own actions and rewards; all four last until the game ends (dead agents stand still)."""
-    from envs.pommerman import flatten_observation
-
     observations, _ = env.reset(seed=env_seed)
     names = list(observations)
     states = [[flatten_observation(observations[a], np.uint8)] for a in names]
@@ -236,9 +230,6 @@ def play_pommerman_game(env, policies: list[RandomPolicy], env_seed: int) -> lis
 def play_random_game(game_id: int, seed: int, max_episode_steps: int, repeat_probability: float,
                      balance_no_actions: bool = False, force_actions: bool = False) -> list[dict[str, np.ndarray]]:
     """Game `game_id` under `seed`, four agents acting with Algorithm 1, as four rollouts."""
-    from envs import game_spec
-    from envs.pommerman import PommeTeamCompetition
-
     spec = game_spec("PommeTeamCompetition")
     env = PommeTeamCompetition(max_steps=max_episode_steps)
     env_seed, rng = rollout_seeds(seed, game_id)

@@ -7,7 +7,7 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from worldmodels.artefacts import atomic_write
+from worldmodels.core.artefacts import atomic_write
 
 
 class CSVLog:

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from worldmodels.artefacts import load_npz, save_npz
-from worldmodels.errors import UserError
+from worldmodels.core.artefacts import load_npz, save_npz
+from worldmodels.core.errors import UserError
 
 
 def module_arrays(module: torch.nn.Module, prefix: str = "") -> dict[str, np.ndarray]:

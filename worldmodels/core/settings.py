@@ -1,10 +1,11 @@
-"""The settings of the five stages, and how a command line becomes them.
+"""The settings of the five stages: their fields, their flags and the checks of their values.
 
 Each stage has a dataclass of settings; every field carries its help text and its source in the
 thesis (or "ours" where the thesis is silent), so `--help` documents each flag with its default and
-where it comes from. Values resolve as defaults < tag preset (`--tag`, see `worldmodels.tags`) <
-explicit flags. The dataclasses live here rather than in the scripts because later stages rebuild
-and check the settings of earlier ones from their artefacts.
+where it comes from. Values resolve as defaults < tag preset (`--tag`) < explicit flags
+(`worldmodels.core.cli.resolve`, which reads the tag files through `worldmodels.core.tags`; both
+read these dataclasses). The dataclasses live here rather than in the scripts because later stages
+rebuild and check the settings of earlier ones from their artefacts.
 
 Flag names are the thesis author's (thesis 3.1), so the thesis's command lines keep working.
 """
@@ -23,8 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from envs import canonical_game
-from worldmodels.errors import UserError
+from worldmodels.core.errors import UserError
 
 STAGES = ("random_rollouts", "vision", "model", "controller", "test")
 
@@ -37,9 +37,9 @@ def setting(default, help: str, source: str = "ours", *, identity: bool = True, 
     `identity=False` marks run-time settings (cores, GPU, paths, ...) that do not change what a stage
     computes, so a rerun that differs only in them still resumes. `extent=True` marks how far a stage
     goes (epochs, episodes): a rerun with another value resumes or continues, but the stage's outputs
-    are complete only for the value they were made with (`worldmodels.records`). The valid range is
-    `minimum <= value <= maximum` and `above < value < below` (each bound optional); a number must
-    also be finite. `name=True` marks a folder name under the data folder (`check_name`).
+    are complete only for the value they were made with (`worldmodels.core.records`). The valid range
+    is `minimum <= value <= maximum` and `above < value < below` (each bound optional); a number
+    must also be finite. `name=True` marks a folder name under the data folder (`check_name`).
     """
     return field(default=default, metadata=dict(help=help, source=source, identity=identity, extent=extent,
                                                 choices=choices, minimum=minimum, maximum=maximum,
@@ -48,7 +48,7 @@ def setting(default, help: str, source: str = "ours", *, identity: bool = True, 
 
 @dataclass
 class CommonSettings:
-    """Flags every stage takes (CONTRACT.md)."""
+    """Flags every stage takes (README, "The five stages")."""
 
     tag: str | None = setting(None, "apply a named experiment preset (python -m worldmodels.tags lists "
                               "them), or a tag file of your own (PATH.toml); explicit flags override it",
@@ -207,7 +207,7 @@ class ControllerSettings(CommonSettings):
                                     "Table 4.6", minimum=0.0, maximum=1.0)
     dream_check: int = setting(16, "before training in the dream, play fixed policies for N episodes each in "
                                "the dream and the real game and compare (0 = skip; worldmodels/dream_check.py)",
-                               "ours (MEASURED.md's sanity check)", identity=False, minimum=0)
+                               "ours (docs/stages.md, \"The dream check\")", identity=False, minimum=0)
     curriculum: tuple[int, int] | None = setting(None, "START,STEP: cap episodes at START steps and add "
                                                  "STEP whenever the best mean fitness improves",
                                                  "thesis 3.1.4.2", minimum=0)
@@ -437,33 +437,6 @@ def validate(settings, sources: dict[str, str] | None = None) -> None:
         if f.metadata["name"] and getattr(settings, f.name) is not None:
             setattr(settings, f.name, check_name(getattr(settings, f.name), where(f.name)))
     _check_together(settings, where)
-
-
-def resolve(stage: str, argv: list[str] | None = None, description: str = ""):
-    """Parse `argv` for `stage`: defaults < the `--tag` preset < explicit flags.
-
-    Returns the stage's settings dataclass with the game canonicalised and the experiment name
-    filled in. Bad values raise `UserError` naming the flag or the tag file's key (argparse itself exits
-    2 for unknown flags).
-    """
-    from worldmodels import tags  # tags reads these dataclasses to check its files
-
-    cls = SETTINGS[stage]
-    explicit = vars(build_parser(cls, description).parse_args(argv))
-    values: dict[str, Any] = {}
-    sources: dict[str, str] = {}
-    tag = explicit.get("tag")
-    if tag is not None:
-        preset, sources = tags.preset_with_sources(tag, stage)
-        values.update(preset)
-    values.update(explicit)
-    sources = {key: where for key, where in sources.items() if key not in explicit}
-    settings = cls(**values)
-    settings.game = canonical_game(settings.game)
-    if settings.experiment_name is None:
-        settings.experiment_name = tags.folder_name(settings.tag) if settings.tag else "default"
-    validate(settings, sources)
-    return settings
 
 
 def to_dict(settings) -> dict[str, Any]:

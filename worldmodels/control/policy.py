@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
-from worldmodels.errors import UserError
+from worldmodels.core.errors import UserError
 
 INPUT_NAMES = ("z", "h", "c", "s")
 

@@ -20,7 +20,7 @@ Two covariance models:
 Use (minimisation by default; `maximize=True` for rewards):
 
 >>> import numpy as np
->>> from worldmodels.cmaes import CMAES
+>>> from worldmodels.control.cmaes import CMAES
 >>> es = CMAES(np.ones(10), 1.0, seed=1)
 >>> while es.best_fitness >= 1e-8:
 ...     X = es.ask()                                # (lambda, n) candidates
@@ -43,7 +43,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-STATE_FORMAT = "worldmodels.cmaes/1"  # the `format` entry of `state_arrays()`; bump on any change
+# The `format` entry of `state_arrays()`, a name of the format (not this module's path); bump on any change.
+STATE_FORMAT = "worldmodels.cmaes/1"
 DIAGONAL_ABOVE = 2000  # `diagonal=None` chooses sep-CMA for n above this (Pommerman: 8,400)
 
 

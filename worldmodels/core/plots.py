@@ -5,13 +5,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from worldmodels.artefacts import atomic_write
-from worldmodels.logs import read_log
+from worldmodels.core.artefacts import atomic_write
+from worldmodels.core.logs import read_log
 
 
 def save_figure(figure, path: str | os.PathLike) -> Path:
     """Lay out `figure`, write it to `path` as a PNG atomically, and close it."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib loads only when a plot is drawn
 
     figure.tight_layout()
     path = Path(path)
@@ -24,10 +24,10 @@ def save_figure(figure, path: str | os.PathLike) -> Path:
 def plot_log(log: str | os.PathLike, x: str, ys: list[str], path: str | os.PathLike, title: str = "",
              logy: bool = False) -> Path:
     """Plot columns `ys` of a log.csv against column `x`, one panel per column."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib loads only when a plot is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: after choosing the Agg backend
 
     rows = read_log(log)
     figure, axes = plt.subplots(1, len(ys), figsize=(4.5 * len(ys), 3.2), squeeze=False)
@@ -49,10 +49,10 @@ def plot_bars(categories: list[str], series: dict[str, list[float | None]], path
               title: str = "", ylabel: str = "") -> Path:
     """A grouped bar chart of shares in [0, 1]: a group per category, a bar per series (in the legend);
     a value None draws no bar."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib loads only when a plot is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: after choosing the Agg backend
 
     width = 0.8 / len(series)
     figure, axis = plt.subplots(figsize=(5 + 0.25 * len(categories) * len(series), 4))

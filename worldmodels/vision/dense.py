@@ -18,13 +18,13 @@ as `mu` and the constant `AE_LOGVAR` as `logvar`. Sampling z = mu + exp(logvar /
 z = mu exactly (exp(-5,000) is 0 in float32 and float64), while every stored value stays finite.
 
 Input scaling: each field of the frame is mapped to [0, 1] by its range in the game's rules,
-x = (s - low) / (high - low) (`worldmodels.state_frames.scale`, which the no-vision Models share; the
-teammate 10..13 becomes 0, 1/3, 2/3, 1). The decoder's sigmoid output is mapped back, rounded to
+x = (s - low) / (high - low) (`worldmodels.data.state_frames.scale`, which the no-vision Models share;
+the teammate 10..13 becomes 0, 1/3, 2/3, 1). The decoder's sigmoid output is mapped back, rounded to
 the nearest integer and clipped to the field's range (`tensor_to_states`).
 
-Loss (`worldmodels.vae.vae_loss`): the VAE's is the ConvVAE's, the squared error summed over the
-375 scaled values plus the KL divergence floored at `kl_tolerance * z_dim`; the AE's is the squared
-error alone.
+Loss (`worldmodels.vision.vae.vae_loss`): the VAE's is the ConvVAE's, the squared error summed over
+the 375 scaled values plus the KL divergence floored at `kl_tolerance * z_dim`; the AE's is the
+squared error alone.
 """
 
 from __future__ import annotations
@@ -36,8 +36,8 @@ import torch
 from torch import nn
 
 from envs.pommerman import FRAME_SIZE
-from worldmodels.state_frames import board_images, decode, scale
-from worldmodels.vae import reparameterize
+from worldmodels.data.state_frames import board_images, decode, scale
+from worldmodels.vision.vae import reparameterize
 
 AE_LOGVAR = -1e4  # the AE's logvar: sigma = exp(-5,000) = 0, so a sampled z is the code itself
 

@@ -6,8 +6,9 @@ the logit of "done" (the episode ends after this step, thesis 3.1.3). Time-major
 inputs (T, B, .), states with one row per sample.
 
 The no-vision Pommerman Models (thesis 4.3.1.3, 4.3.2.1) are the same network with `z` the scaled
-375-value raw frame s_t (`worldmodels.state_frames`), `a` the one-hot action, and `output="mse"`:
-a linear layer predicting s_{t+1} directly in place of the MDN, trained with the squared error.
+375-value raw frame s_t (`worldmodels.data.state_frames`), `a` the one-hot action, and
+`output="mse"`: a linear layer predicting s_{t+1} directly in place of the MDN, trained with the
+squared error.
 
 Both recurrent layers expose what the World Models controller reads (thesis 3.3.2): `state.h`
 and `state.c` (B, H), the (controller) LSTM's hidden and cell state; the DNC's state also holds
@@ -23,10 +24,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from worldmodels.artefacts import load_npz
-from worldmodels.checkpoints import load_module
-from worldmodels.errors import UserError
-from worldmodels.mdn import MDNHead, Mixture, mdn_nll
+from dnc import DNC
+from worldmodels.core.artefacts import load_npz
+from worldmodels.core.checkpoints import load_module
+from worldmodels.core.errors import UserError
+from worldmodels.memory.mdn import MDNHead, Mixture, mdn_nll
 
 
 class LSTMState(NamedTuple):
@@ -79,8 +81,6 @@ class DNCCore(nn.Module):
     def __init__(self, input_size: int, hidden_size: int, memory_slots: int, memory_width: int,
                  read_heads: int, sparse_k: int, memory_checkpoint: int = 0):
         super().__init__()
-        from dnc import DNC
-
         self.dnc = DNC(input_size, hidden_size, hidden_size, memory_slots, memory_width, read_heads, sparse_k,
                        memory_checkpoint=memory_checkpoint)
 

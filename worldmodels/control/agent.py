@@ -13,9 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from worldmodels.executors import closed_at_exit, replayed_after_a_crash
-from worldmodels.policy import ControllerShape, act, controller_features
-from worldmodels.vae import frames_to_tensor
+from envs import make_env
+from worldmodels.control.policy import ControllerShape, act, controller_features
+from worldmodels.core.executors import closed_at_exit, replayed_after_a_crash
+from worldmodels.memory.mdnrnn import load_model
+from worldmodels.vision.files import load_vision
+from worldmodels.vision.vae import frames_to_tensor
 
 
 @dataclass(frozen=True)
@@ -73,13 +76,10 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
     key = (job.vision_path, job.model_path, job.shape.game, job.max_episode_steps, job.frame_resize)
 
     def build():
-        from envs import make_env
-        from worldmodels.mdnrnn import load_model
-        from worldmodels.vae import load_vision
-
         torch.set_num_threads(1)
         env = closed_at_exit(lambda: make_env(job.shape.game, job.frame_resize, job.max_episode_steps))
         _WORKER[key] = (env, load_vision(job.vision_path)[0], load_model(job.model_path)[0])
+
     def play():
         if key not in _WORKER:
             build()

@@ -37,21 +37,22 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from worldmodels import seeding, team
-from worldmodels.artefacts import Field, load_npz, read_json, save_npz
-from worldmodels.cmaes import CMAES
-from worldmodels.curriculum import Curriculum
-from worldmodels.devices import set_threads
-from worldmodels.errors import UserError
-from worldmodels.executors import Stragglers, make_executor
-from worldmodels.layout import finish_stage, prepare_stage, stage_dir
-from worldmodels.logs import CSVLog
-from worldmodels.mdnrnn import MODEL_FILE
-from worldmodels.media import write_gif
-from worldmodels.plots import plot_log
-from worldmodels.records import Inputs
-from worldmodels.team import MEMBERS, WIN, TeamJob, play_games, run_team_game, tally, team_shape, trial_setup
-from worldmodels.vae import VISION_FILE
+from worldmodels.control.cmaes import CMAES
+from worldmodels.control.curriculum import Curriculum
+from worldmodels.core import seeding
+from worldmodels.core.artefacts import Field, load_npz, read_json, save_npz
+from worldmodels.core.devices import set_threads
+from worldmodels.core.errors import UserError
+from worldmodels.core.executors import Stragglers, make_executor
+from worldmodels.core.layout import finish_stage, prepare_stage, stage_dir
+from worldmodels.core.logs import CSVLog
+from worldmodels.core.media import write_gif
+from worldmodels.core.plots import plot_log
+from worldmodels.core.records import Inputs
+from worldmodels.memory.mdnrnn import MODEL_FILE
+from worldmodels.pommerman import team
+from worldmodels.pommerman.team import MEMBERS, WIN, TeamJob, play_games, run_team_game, tally, team_shape, trial_setup
+from worldmodels.vision.files import VISION_FILE
 
 CONTROLLER_FILE = "controller.npz"
 SNAPSHOT = re.compile(r"snapshot_(\d{5})\.npz$")
@@ -152,7 +153,7 @@ def write_sample(settings, folder: Path, paths, shape, means: np.ndarray, genera
 
 
 def agent_inputs(settings) -> dict[str, Inputs]:
-    """The Vision and Model every learned agent uses (`worldmodels.records`)."""
+    """The Vision and Model every learned agent uses (`worldmodels.core.records`)."""
     vision, model = stage_dir(settings, "vision"), stage_dir(settings, "model")
     return {VISION_FILE: Inputs(vision, (VISION_FILE,)), MODEL_FILE: Inputs(model, (MODEL_FILE,))}
 
@@ -257,7 +258,7 @@ def train_pair(settings) -> Path:
 def pair_win_rate(settings, controller: dict, inputs: dict[str, Inputs], record: str) -> dict:
     """Stage 5 for Pommerman: the win rate against SimpleAgents over --rollouts games; `controller`
     holds the controller's settings (from its file, or the tag's for the random pair); `inputs` and
-    `record` are test.py's (`worldmodels.records`)."""
+    `record` are test.py's (`worldmodels.core.records`)."""
     paths = paths_of(settings)
     shape = shape_for(controller["weights_type"], controller.get("controller_inputs"), paths)
     n = shape.parameters

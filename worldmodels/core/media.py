@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodels.artefacts import atomic_write
+from worldmodels.core.artefacts import atomic_write
 
 
 def upscale(frames: np.ndarray, scale: int) -> np.ndarray:
@@ -19,7 +19,7 @@ def upscale(frames: np.ndarray, scale: int) -> np.ndarray:
 
 def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float = 30.0, scale: int = 1) -> Path:
     """Write (T, H, W, 3) uint8 frames as a looping GIF at `fps` frames per second."""
-    import imageio.v3 as iio
+    import imageio.v3 as iio  # lazy: imageio loads only when an image is written
 
     frames = np.asarray(frames)
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
@@ -35,7 +35,7 @@ def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float = 30.0, sc
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:
     """Write an (H, W, 3) uint8 image as PNG."""
-    import imageio.v3 as iio
+    import imageio.v3 as iio  # lazy: imageio loads only when an image is written
 
     path = Path(path)
     data = iio.imwrite("<bytes>", np.asarray(image, np.uint8), extension=".png")  # as write_gif

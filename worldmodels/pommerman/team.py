@@ -22,13 +22,18 @@ from __future__ import annotations
 import random
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from worldmodels import seeding
-from worldmodels.errors import UserError
-from worldmodels.policy import ControllerShape, act, controller_features, controller_shape
+from envs.pommerman import FRAME_SIZE, PommeTeamCompetition, SimpleAgent, flatten_observation
+from envs.pommerman.constants import NUM_ACTIONS, Result
+from worldmodels.control.policy import ControllerShape, act, controller_features, controller_shape
+from worldmodels.core import seeding
+from worldmodels.core.errors import UserError
+from worldmodels.memory.mdnrnn import load_model
+from worldmodels.vision.files import load_vision
 
 GAME = "PommeTeamCompetition"
 MEMBERS = 2  # controllers in a team (thesis 3.1.4.3)
@@ -39,9 +44,6 @@ OPPONENTS = ("simple", "self-play")
 def team_shape(weights_type: int, inputs: str | None, z_dim: int, hidden_dim: int) -> ControllerShape:
     """One member's controller: 6 outputs over the inputs (6 x (375 + 512 + 512) + 6 = 8,400 for
     Table 4.12's "s,h,c" and the Model's 512 hidden units)."""
-    from envs.pommerman import FRAME_SIZE
-    from envs.pommerman.constants import NUM_ACTIONS
-
     return controller_shape(GAME, weights_type, inputs, z_dim, hidden_dim, NUM_ACTIONS, FRAME_SIZE)
 
 
@@ -107,8 +109,6 @@ def state_latents(vision, states: torch.Tensor) -> torch.Tensor:
 def model_actions(model, actions: torch.Tensor) -> torch.Tensor:
     """Actions (B, 1) as action indices, in the form the Model was trained on: the index itself (the
     rollouts' `actions` (T, 1)) or, for a Model with 6 action inputs, one-hot."""
-    from envs.pommerman.constants import NUM_ACTIONS
-
     if model.action_dim == 1:
         return actions
     if model.action_dim == NUM_ACTIONS:
@@ -120,9 +120,6 @@ def model_actions(model, actions: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def play_team_game(env, vision, model, job: TeamJob) -> GameResult:
     """One game of `job.team` against its opponent in `env` (a PommeTeamCompetition)."""
-    from envs.pommerman import SimpleAgent, flatten_observation
-    from envs.pommerman.constants import Result
-
     start = time.perf_counter()
     names = env.possible_agents
     setup = job.setup
@@ -168,11 +165,6 @@ def play_team_game(env, vision, model, job: TeamJob) -> GameResult:
 
 def load_agent_models(vision_path: str, model_path: str):
     """The Vision and Model every agent of a game uses, from their files: (vision, model)."""
-    from pathlib import Path
-
-    from worldmodels.mdnrnn import load_model
-    from worldmodels.vae import load_vision
-
     for path, stage in ((vision_path, "vision"), (model_path, "model")):
         if not Path(path).exists():
             raise UserError(f"{path}: not found; run {stage}.py first")
@@ -189,8 +181,6 @@ _WORKER: dict[tuple, tuple] = {}
 
 def run_team_game(job: TeamJob) -> GameResult:
     """Task: build (once per worker process) the env, Vision and Model, and play one game."""
-    from envs.pommerman import PommeTeamCompetition
-
     loader = load_agent_models
     key = (job.vision_path, job.model_path, loader)
     if key not in _WORKER:

@@ -9,11 +9,12 @@ Each stage folder holds, beside its `settings.json`, a `record.json` (`test/` on
      "complete": true,                        false from the start until the outputs are written
      "outputs":  {NAME: {"sha256": H, "size": S, "mtime_ns": M}}}     the artefacts, relative names
 
-`identity` holds the stage's identity settings, `extent` how far it went (`worldmodels.settings.setting`:
-the epochs a Vision or Model trained, the episodes a test played). An input is a group of upstream files
-(the rollouts, the latents, `vision.npz`, ...); its digest is the sha256 of the names and sha256s of
-its files, read from the upstream's own record when the file's size and mtime are as recorded there
-(so checking 10,000 rollouts costs 10,000 `stat` calls), else from the file's bytes.
+`identity` holds the stage's identity settings, `extent` how far it went
+(`worldmodels.core.settings.setting`: the epochs a Vision or Model trained, the episodes a test
+played). An input is a group of upstream files (the rollouts, the latents, `vision.npz`, ...); its
+digest is the sha256 of the names and sha256s of its files, read from the upstream's own record
+when the file's size and mtime are as recorded there (so checking 10,000 rollouts costs 10,000
+`stat` calls), else from the file's bytes.
 
 A stage is complete when its record says complete, its identity and every input digest equal what
 the settings and the upstream files give now, and every output is present with its recorded digest.
@@ -30,8 +31,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from worldmodels.artefacts import read_json, write_json
-from worldmodels.errors import UserError
+from worldmodels.core.artefacts import read_json, write_json
+from worldmodels.core.errors import UserError
 
 RECORD = "record.json"
 _CHUNK = 1 << 20

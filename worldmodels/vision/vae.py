@@ -1,5 +1,5 @@
-"""Vision: the convolutional VAE of World Models (thesis 3.1.2; Ha and Schmidhuber 2018, A.1), and the
-Vision's files for every kind of Vision (Pommerman's dense VAE and AE: `worldmodels.dense_vision`).
+"""Vision: the convolutional VAE of World Models (thesis 3.1.2; Ha and Schmidhuber 2018, A.1), and its
+loss, which Pommerman's dense Visions (`worldmodels.vision.dense`) share.
 
 Encoder: four 4x4 convolutions with stride 2 and ReLU (32, 64, 128, 256 channels) take a 64x64x3
 frame to 2x2x256 = 1024 features, and two dense layers give the mean `mu` and log-variance
@@ -13,21 +13,14 @@ Loss: the squared error summed over pixels plus the KL divergence from N(0, I), 
 Every Vision has the same interface: `encode(x) -> (mu, logvar)`, `decode(z)`, `forward(x, generator)
 -> (reconstruction, mu, logvar)`, `variational`, `autocast_bf16` (whether bf16 autocast pays off), and
 `frames_to_tensor` / `tensor_to_frames` / `frames_to_images` between its input tensors and the
-rollouts' frames (uint8) and images of them.
+rollouts' frames (uint8) and images of them; `worldmodels.vision.files` builds, saves and loads any
+of them.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import numpy as np
 import torch
 from torch import nn
-
-from worldmodels.artefacts import Field, load_npz, save_npz
-from worldmodels.checkpoints import load_module, module_arrays
-from worldmodels.errors import UserError
-from worldmodels.rollouts import frame_count, load_frames
 
 
 def frames_to_tensor(frames, device: torch.device | str = "cpu") -> torch.Tensor:
@@ -87,7 +80,8 @@ class ConvVAE(nn.Module):
         h = self.fc_decode(z)  # (B, 1024)
         # The first transposed convolution sees a 1x1 input, so it is one matrix product:
         # out[b, o, i, j] = sum_c h[b, c] W[c, o, i, j] + bias[o]. As a matmul it runs about 1.5x
-        # faster on CPU than the convolution routine (MEASURED.md), with the same parameters.
+        # faster on CPU than the convolution routine (docs/stages.md, Stage 2's deviations), with the
+        # same parameters.
         weight = self.deconv1.weight  # (1024, 128, 5, 5)
         out = (h @ weight.flatten(1)).view(-1, 128, 5, 5) + self.deconv1.bias.view(1, 128, 1, 1)
         return self.decoder(out)
@@ -117,76 +111,3 @@ def vae_loss(x: torch.Tensor, reconstruction: torch.Tensor, mu: torch.Tensor, lo
 
 def parameter_count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
-
-
-# ------------------------------------------------------------------------------- the Vision's files
-
-VISION_FILE = "vision.npz"
-
-
-def build_vision(settings: dict) -> nn.Module:
-    """The Vision that `settings` (a VisionSettings as a dict) describe: the ConvVAE (`cvae`), or the
-    dense VAE (`vae`, Table 4.8) or AE (`ae`, Table 4.9) of Pommerman's state frames."""
-    if settings["vision_type"] == "cvae":
-        return ConvVAE(settings["z_dim"])
-    from worldmodels.dense_vision import DenseVision
-
-    hidden = tuple(settings["hidden_dims"])
-    if not hidden or min(hidden) < 1:
-        raise UserError(f"--hidden_dims {','.join(map(str, hidden))}: expected one or more sizes >= 1")
-    return DenseVision(settings["z_dim"], hidden, variational=settings["vision_type"] == "vae")
-
-
-def save_vision(path, vae: nn.Module, settings: dict) -> None:
-    save_npz(path, module_arrays(vae), settings)
-
-
-def load_vision(path, device: torch.device | str = "cpu") -> tuple[nn.Module, dict]:
-    """Rebuild the Vision from its file alone: (model in eval mode, the settings that made it)."""
-    data = load_npz(path)
-    settings = data["settings"]
-    if "z_dim" not in settings or "vision_type" not in settings:
-        raise UserError(f"{path}: not a Vision file (its settings lack z_dim and vision_type)")
-    vae = build_vision(settings)
-    load_module(vae, data, path)
-    return vae.to(device).eval(), settings
-
-
-def latent_schema(z_dim: int) -> dict[str, Field]:
-    return {"mu": Field(np.float32, ("T+1", z_dim)), "logvar": Field(np.float32, ("T+1", z_dim))}
-
-
-@torch.no_grad()
-def encode_frames(vae: nn.Module, frames: np.ndarray, batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """uint8 frames (N, 64, 64, 3) or states (N, 375) -> `mu`, `logvar` (N, z) float32."""
-    device = next(vae.parameters()).device
-    mus, logvars = [], []
-    for start in range(0, len(frames), batch_size):
-        mu, logvar = vae.encode(vae.frames_to_tensor(frames[start:start + batch_size], device))
-        mus.append(mu.float().cpu().numpy())
-        logvars.append(logvar.float().cpu().numpy())
-    return np.concatenate(mus), np.concatenate(logvars)
-
-
-_VISIONS: dict[tuple[str, int], nn.Module] = {}  # per process: the Vision of a file, by path and modification time
-
-
-def encode_rollout(job: tuple[str, str, str, dict]) -> str:
-    """Task: encode one rollout to its latent file unless a complete one exists; returns the status."""
-    vision_path, rollout, latent, identity = job
-    if Path(latent).exists():
-        try:
-            data = load_npz(latent, latent_schema(identity["z_dim"]))
-            if len(data["mu"]) == frame_count(rollout) and all(
-                    data["settings"].get(k) == v for k, v in identity.items()):
-                return "kept"
-        except UserError:
-            pass
-    key = (vision_path, Path(vision_path).stat().st_mtime_ns if Path(vision_path).exists() else 0)
-    if key not in _VISIONS:  # a Vision trained on since is a new file
-        torch.set_num_threads(1)
-        _VISIONS.clear()
-        _VISIONS[key] = load_vision(vision_path)[0]
-    mu, logvar = encode_frames(_VISIONS[key], load_frames(rollout))
-    save_npz(latent, {"mu": mu, "logvar": logvar}, identity)
-    return "encoded"

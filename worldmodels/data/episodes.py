@@ -8,7 +8,8 @@ seed and the epoch, so a resumed run sees the same batches as an unbroken one.
 
 The Model holds whole rollouts as `Episode`s (latents and actions; with `--model_input frames` the
 raw Pommerman frames as uint8 and the actions one-hot, thesis 4.3.1.3) and trains on padded,
-masked batches of them (`episode_batch`).
+masked batches of them (`episode_batch`); the latents are the Vision's encodings of the rollouts,
+one file per rollout (`latent_schema`).
 """
 
 from __future__ import annotations
@@ -20,8 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from worldmodels import seeding
-from worldmodels.rollouts import frame_count, load_frames
+from envs.pommerman.constants import NUM_ACTIONS
+from worldmodels.core import seeding
+from worldmodels.core.artefacts import Field, check_schema, load_npz
+from worldmodels.core.errors import UserError
+from worldmodels.data.rollouts import frame_count, load_frames, state_rollout_schema
+from worldmodels.data.state_frames import scale
 
 
 @dataclass(frozen=True)
@@ -109,28 +114,25 @@ class Episode:
     def inputs(self, rng: np.random.Generator | None) -> np.ndarray:
         """(T+1, D) float32: the scaled raw frames, else z ~ N(mu, sigma) with `rng` (thesis 3.1.3) or mu."""
         if self.states is not None:
-            from worldmodels.state_frames import scale
-
             return scale(self.states)
         if rng is None:
             return self.mu
         return self.mu + np.exp(0.5 * self.logvar) * rng.standard_normal(self.mu.shape, np.float32)
 
 
+def latent_schema(z_dim: int) -> dict[str, Field]:
+    """The keys of a rollout's latent file (`vision/latents/rollout_NNNNNN.npz`), one row per frame."""
+    return {"mu": Field(np.float32, ("T+1", z_dim)), "logvar": Field(np.float32, ("T+1", z_dim))}
+
+
 def load_episode(job: tuple[int, str, str, int, int]) -> Episode:
     """Task: read one rollout's actions and terminations and its latents, checking their sizes."""
-    from worldmodels.artefacts import Field, load_npz
-    from worldmodels.errors import UserError
-    from worldmodels.vae import latent_schema
-
     rollout_id, rollout, latent, z_dim, action_dim = job
     with np.load(rollout, allow_pickle=False) as data:
         try:
             actions, terminated = data["actions"], data["terminated"]
         except (KeyError, ValueError, OSError) as error:
             raise UserError(f"{rollout}: cannot read actions and terminated ({error})") from error
-    from worldmodels.artefacts import check_schema
-
     check_schema(rollout, {"actions": actions, "terminated": terminated},
                  {"actions": Field(np.float32, ("T", action_dim)), "terminated": Field(np.bool_, ("T",))})
     latents = load_npz(latent)
@@ -151,11 +153,6 @@ def one_hot_actions(actions: np.ndarray, count: int) -> np.ndarray:
 
 def load_frame_episode(job: tuple[int, str]) -> Episode:
     """Task: one Pommerman rollout as raw frames (`states`) and one-hot actions, checked (thesis 4.3.1.3)."""
-    from envs.pommerman.constants import NUM_ACTIONS
-    from worldmodels.artefacts import load_npz
-    from worldmodels.errors import UserError
-    from worldmodels.rollouts import state_rollout_schema
-
     rollout_id, rollout = job
     data = load_npz(rollout, state_rollout_schema())
     actions = data["actions"]

@@ -6,7 +6,8 @@ thesis reuses one data set for several Models, 4.2.2.1), `vision/` of `--vision_
 
 `prepare_stage` opens a stage's folder for work: it takes the folder's lock (one process per stage
 folder), refuses a folder made with other settings or inputs unless `--no_resume`, and records what
-the stage starts from (`worldmodels.records`). `stage_status` says whether the stage is complete.
+the stage starts from (`worldmodels.core.records`). `stage_status` says whether the stage is
+complete.
 """
 
 from __future__ import annotations
@@ -19,12 +20,12 @@ import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from worldmodels import records
-from worldmodels.artefacts import read_json, remove_temporaries, write_json
-from worldmodels.errors import UserError
-from worldmodels.executors import resolve_cores
-from worldmodels.records import Inputs, Status
-from worldmodels.settings import SETTINGS, extent, identity, recorded_identity, to_dict
+from worldmodels.core import records
+from worldmodels.core.artefacts import read_json, remove_temporaries, write_json
+from worldmodels.core.errors import UserError
+from worldmodels.core.executors import resolve_cores
+from worldmodels.core.records import Inputs, Status
+from worldmodels.core.settings import SETTINGS, extent, identity, recorded_identity, to_dict
 
 _FROM = {"random_rollouts": "rollouts_from", "vision": "vision_from", "model": "model_from"}
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from envs.pommerman import constants as C
 from envs.pommerman.frame import FRAME_LAYOUT, FRAME_SIZE
+from envs.pommerman.render import tiles
 
 BOARD_VALUES = tuple(range(int(C.Item.Agent3) + 1))  # 0 Passage .. 13 Agent3 (5 = Fog)
 AGENT_VALUES = tuple(range(int(C.Item.Agent0), int(C.Item.Agent3) + 1))
@@ -176,8 +177,6 @@ def random_expectation(real: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def board_images(frames: np.ndarray, cell_size: int = 8) -> np.ndarray:
     """(N, 11 cs, 11 cs, 3) uint8 pictures of the boards of integer frames (N, 375), for sample collages."""
-    from envs.pommerman.render import tiles
-
     boards = np.clip(frames[:, FRAME_LAYOUT["board"]], 0, len(BOARD_VALUES) - 1).reshape(-1, C.BOARD_SIZE, C.BOARD_SIZE)
     cells = tiles(cell_size)[boards]  # (N, 11, 11, cs, cs, 3)
     return cells.transpose(0, 1, 3, 2, 4, 5).reshape(len(frames), C.BOARD_SIZE * cell_size, C.BOARD_SIZE * cell_size, 3)

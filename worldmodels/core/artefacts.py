@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodels.errors import UserError
+from worldmodels.core.errors import UserError
 
 try:  # ISA-L's deflate: the same format as zlib's, several times faster
     from isal import isal_zlib as _zlib
