@@ -31,7 +31,7 @@ gave ratios that moved by several percent from one run to the next). Printed: th
 median of the `--repeats` rounds, and `paired`, the median over the rounds of the time relative
 to the group's first configuration in the same round (the steadiest ratio).
 Activation memory: the bytes of the distinct tensor storages autograd keeps for backward
-(counted with `dnc.perf.count_saved`, which also sees what a memory checkpoint's tape holds),
+(counted with `dnc.fast.perf.count_saved`, which also sees what a memory checkpoint's tape holds),
 divided by the timesteps; on CUDA also the peak allocated memory. The counts do not depend on the
 machine or its load (`--memory_only` prints them without timing anything).
 """
@@ -50,7 +50,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-# libgomp reads this once, when torch loads (dnc/perf.py); an exported value is kept
+# libgomp reads this once, when torch loads (dnc/fast/perf.py); an exported value is kept
 os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 
 import torch  # noqa: E402
@@ -116,7 +116,7 @@ def saved_bytes(run, model) -> int:
 
 def measure_group(configs, B, T, X, repeats, device, timed=True):
     """Time `configs` (`(name, model, forward)`, or `(name, model, forward, kernel_threads)` for a
-    pass with another `dnc.link.KERNEL_THREADS`) at batch `B`, their passes interleaved.
+    pass with another `dnc.fast.threads.KERNEL_THREADS`) at batch `B`, their passes interleaved.
 
     After one warm-up pass each (which also compiles the kernels), every round times one
     forward+backward pass of each configuration, in an order that alternates from round to round,
@@ -287,7 +287,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gpu", action="store_true", help="run on CUDA (when available)")
     ap.add_argument("--no_tune_allocator", action="store_true", help="leave glibc malloc as it is")
     ap.add_argument("--kernel_threads", choices=("auto", "numba", "pool", "serial"), default="auto",
-                    help="how the Numba kernels use the threads (dnc.link.KERNEL_THREADS)")
+                    help="how the Numba kernels use the threads (dnc.fast.threads.KERNEL_THREADS)")
     ap.add_argument("--against", metavar="DIR", default=None,
                     help="time this checkout's DNC paired against the dnc/ package of the checkout DIR")
     ap.add_argument("--memory_only", action="store_true",

@@ -48,7 +48,7 @@ class DNC(nn.Module):
         False makes every step fully differentiable (used by the gradient checks).
       memory_checkpoint: 0 (or 1) keeps every step's memory `M_t` for backward; `S >= 2` keeps it only
         every `S` steps of a `forward` call and rebuilds the rest in backward from the kept ones
-        (`dnc.memory_tape`): the same gradients, `[B, N, W]` per step less activation memory, one
+        (`dnc.fast.memory_tape`): the same gradients, `[B, N, W]` per step less activation memory, one
         more erase-and-write pass per step.
 
     Shapes: `forward(x [T, B, X], state) -> (y [T, B, Y], state)`, `step(x [B, X], state) ->

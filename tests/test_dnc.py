@@ -563,7 +563,7 @@ def test_in_place_steps_refuse_autograd():
 
 
 def assert_same_up_to_the_builds_rounding(got, want):
-    """`got` and `want` are the same model run with the kernels of `_kernels.PARALLEL` in their
+    """`got` and `want` are the same model run with the kernels of `dnc.fast.kernels.PARALLEL` in their
     `parallel=True` builds and in their serial builds: equal up to a few roundings.
 
     The two builds are separate LLVM compilations of one source under `fastmath`, which lets LLVM

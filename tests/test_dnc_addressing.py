@@ -289,7 +289,7 @@ def test_dense_link_on_two_threads_matches_the_plain_equations(g, mode, monkeypa
 
 
 def _kernel_arguments(name, rng, dtype):
-    """Random arguments of kernel `name` (`dnc._kernels`): inputs, then zeroed outputs (odd sizes,
+    """Random arguments of kernel `name` (`dnc.fast.kernels`): inputs, then zeroed outputs (odd sizes,
     four heads as the link kernels take them, a sparse row of three)."""
     b, n, w, k = 5, 13, 7, 3
     r = lambda *shape: rng.random(shape).astype(dtype)  # noqa: E731
@@ -313,7 +313,7 @@ def _kernel_arguments(name, rng, dtype):
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("name", fast_threads.kernels.PARALLEL)
 def test_parallel_builds_split_the_batch_exactly_and_agree_with_the_serial_builds(name, dtype):
-    """The `parallel=True` build of each kernel in `_kernels.PARALLEL` writes on two of Numba's
+    """The `parallel=True` build of each kernel in `dnc.fast.kernels.PARALLEL` writes on two of Numba's
     threads exactly what it writes on one (each sample runs the same compiled code, whichever
     thread takes it, so its results do not depend on the thread count), and what the serial build
     writes up to the last bits.

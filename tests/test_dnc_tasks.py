@@ -123,7 +123,7 @@ def test_each_task_learns_with_the_dnc(tmp_path, task):
 
 
 def test_the_cli_restarts_itself_with_the_openmp_spincount_and_keeps_an_explicit_one(tmp_path):
-    """`python -m dnc.tasks` needs GOMP_SPINCOUNT before torch loads (dnc/perf.py), so it restarts
+    """`python -m dnc.tasks` needs GOMP_SPINCOUNT before torch loads (dnc/fast/perf.py), so it restarts
     itself with it; a value the user exported is kept as it is."""
     import os
     import subprocess

@@ -180,7 +180,6 @@ def test_no_circle_between_the_modules_of_worldmodels_envs_and_the_scripts():
     assert circles(module_edges(lambda module: package(module) != "dnc")) == []
 
 
-@pytest.mark.xfail(strict=False, reason="dnc/ is being split into reference and fast layers")
 def test_no_circle_between_the_modules_of_dnc():
     assert circles(module_edges(lambda module: package(module) == "dnc")) == []
 
@@ -192,11 +191,9 @@ AREAS = {  # the modules whose project imports must sit at the top, by area
     "dnc": lambda module: module.startswith("dnc"),
     "scripts": lambda module: module in SCRIPTS,
 }
-BEING_EDITED = pytest.mark.xfail(strict=False, reason="another worker's area, its lazy imports not yet marked")
 
 
-@pytest.mark.parametrize("area", [pytest.param(area, marks=BEING_EDITED) if area in ("envs.pommerman", "dnc")
-                                  else area for area in AREAS])
+@pytest.mark.parametrize("area", list(AREAS))
 def test_project_imports_sit_at_the_top_of_their_module_unless_marked_lazy(area):
     hidden = []
     for module, path in MODULES.items():

@@ -1,10 +1,12 @@
 """The two toy tasks of thesis appendix A: the MDN on an inverted sinusoid (A.1) and CMA-ES on the
 shifted Schaffer function (A.2), each a check that the component works, with the thesis's figures.
 
-    python -m worldmodels.toys mdn --out toys/        # A.1: Figures A.1-A.3, ~5 s
-    python -m worldmodels.toys mdn --out toys/ --full # longer training (20,000 steps)
+    python -m worldmodels.toys mdn --out toys/        # A.1: Figures A.1-A.3, ~10 s
+    python -m worldmodels.toys mdn --out toys/ --full # longer training (20,000 steps), ~40 s
     python -m worldmodels.toys mdn --out toys/ --data ha   # Bishop's / Ha's variant of the data
-    python -m worldmodels.toys cmaes --out toys/      # A.2: a Figure A.4-style PNG, ~2 s
+    python -m worldmodels.toys cmaes --out toys/      # A.2: a Figure A.4-style PNG, ~5 s
+
+(wall-clock times of the whole command, imports included, on 2 cores of an AMD EPYC.)
 
 A.1 (`mdn`): y ~ U[0, 1) (500 points), x = sin(2 pi y) + 0.2 U[0, 1) cos(2 pi y + 2) (eqs. A.1, A.2),
 a one-to-many mapping from x to y. A feedforward network trained with MSE learns the conditional
@@ -32,10 +34,13 @@ import math
 from pathlib import Path
 
 import numpy as np
+import torch
+from torch import nn
 
 from worldmodels.control.cmaes import CMAES
 from worldmodels.core.artefacts import atomic_write
 from worldmodels.core.errors import report_errors
+from worldmodels.memory.mdn import MDNHead, mdn_nll
 from worldmodels.memory.sampler import draw, sample_mixture
 
 SOLUTION = np.array([10.0, 10.0])  # the optimum of the shifted Schaffer function (eq. A.3)
@@ -161,11 +166,6 @@ def fit_mse_and_mdn(x: np.ndarray, y: np.ndarray, seed: int = 0, steps: int = 30
     (the mixture's NLL per point), `mse_net`, `mdn_net` (the torch modules) and `scale`
     (x_mean, x_std, y_mean, y_std).
     """
-    import torch  # lazy: torch (seconds to import) is for the MDN toy only, not the CMA-ES one
-    from torch import nn  # lazy: as torch
-
-    from worldmodels.memory.mdn import MDNHead, mdn_nll  # lazy: it imports torch
-
     x_mean, x_std, y_mean, y_std = x.mean(), x.std(), y.mean(), y.std()
     inputs = torch.as_tensor((x - x_mean) / x_std, dtype=torch.float32)[:, None]   # (N, 1)
     targets = torch.as_tensor((y - y_mean) / y_std, dtype=torch.float32)[:, None]  # (N, 1)
@@ -199,8 +199,6 @@ def fit_mse_and_mdn(x: np.ndarray, y: np.ndarray, seed: int = 0, steps: int = 30
 
 def predict_mse(fit: dict, x: np.ndarray) -> np.ndarray:
     """The MSE network's prediction of y at `x` (N,) -> (N,)."""
-    import torch  # lazy: as in fit_mse_and_mdn
-
     x_mean, x_std, y_mean, y_std = fit["scale"]
     with torch.no_grad():
         out = fit["mse_net"](torch.as_tensor((x - x_mean) / x_std, dtype=torch.float32)[:, None])
@@ -209,8 +207,6 @@ def predict_mse(fit: dict, x: np.ndarray) -> np.ndarray:
 
 def sample_mdn(fit: dict, x: np.ndarray, rng: np.random.Generator, temperature: float = 1.0) -> np.ndarray:
     """One sample of y from the mixture at each `x` (N,) -> (N,), with the project's sampler."""
-    import torch  # lazy: as in fit_mse_and_mdn
-
     x_mean, x_std, y_mean, y_std = fit["scale"]
     with torch.no_grad():
         mixture = fit["mdn_net"](torch.as_tensor((x - x_mean) / x_std, dtype=torch.float32)[:, None])

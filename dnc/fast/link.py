@@ -65,7 +65,7 @@ class DenseLink(torch.autograd.Function):
             gl = grad_link.contiguous() if has else prev_link[:1, :1, :1]
             gf, gb, wr_k = (_kernel_heads(t) for t in (grad_forward, grad_backward, wr))
             # (The incoming gradient's buffer is never overwritten, even where it could be: a hook
-            # may hold it. `dnc.perf.tune_allocator()` makes the fresh buffer cheap instead.)
+            # may hold it. `dnc.fast.perf.tune_allocator()` makes the fresh buffer cheap instead.)
             outs = [torch.empty_like(prev_link), torch.empty_like(w), torch.empty_like(p), torch.empty_like(wr_k)]
             run("link_backward", prev_link.numpy(), w.numpy(), p.numpy(), wr_k.numpy(), gl.numpy(), has,
                  gf.numpy(), gb.numpy(), *(o.numpy() for o in outs))

@@ -16,6 +16,8 @@ import sys
 from .agents import make_agent
 from .constants import Result
 from .env import AGENTS, PommeTeamCompetition
+from .render import render_rgb, save_gif
+from .replay import first_difference, load_traces
 
 
 def play(agent_names: list[str], seed: int = 0, gif: str | None = None, fog_agent: int | None = None,
@@ -28,8 +30,6 @@ def play(agent_names: list[str], seed: int = 0, gif: str | None = None, fog_agen
     env = PommeTeamCompetition(max_steps=max_steps, board_generator=board_generator)
     obs, _ = env.reset(seed=seed)
     if gif:
-        from .render import render_rgb, save_gif
-
         draw = lambda: render_rgb(env.game, cell_size, fog_agent)  # noqa: E731
     frames = [draw()] if gif else []
     rewards, infos = {}, {}
@@ -48,8 +48,6 @@ def play(agent_names: list[str], seed: int = 0, gif: str | None = None, fog_agen
 
 
 def check(path: str) -> int:
-    from .replay import first_difference, load_traces
-
     total = failed = 0
     for trace in load_traces(path):
         total += 1

@@ -24,6 +24,7 @@ from .constants import (
     Item,
 )
 from .engine import Game, make_board, make_board_legacy, make_items
+from .render import render_ansi, render_rgb
 
 AGENTS = [f"agent_{i}" for i in range(NUM_AGENTS)]
 # Bounds of the spaces: blast strength is capped at 4 here but at 10 in other configs, and a
@@ -229,8 +230,6 @@ class PommeTeamCompetition(ParallelEnv):
     def render(self):
         if self.render_mode is None:
             return None
-        from .render import render_ansi, render_rgb  # imported lazily: only renders need it
-
         if self.render_mode == "ansi":
             return render_ansi(self.game)
         return render_rgb(self.game, fog_agent=self.fog_agent)

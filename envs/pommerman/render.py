@@ -124,7 +124,7 @@ def render_ansi(game: Game) -> str:
 
 def save_gif(frames: Iterable[np.ndarray], path: str, fps: int = 8) -> None:
     """Write RGB frames to an animated GIF (imageio)."""
-    import imageio.v3 as iio
+    import imageio.v3 as iio  # lazy: imageio loads only when a GIF is written
 
     # The pillow GIF writer takes the frame duration in milliseconds.
     iio.imwrite(path, np.stack(list(frames)), duration=round(1000 / fps), loop=0)
