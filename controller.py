@@ -10,8 +10,14 @@ Writes  DATA_DIR/GAME/EXPERIMENT/controller/
 
 Each generation, CMA-ES proposes --lambda_ candidates; each is scored by its mean cumulative reward
 over --trials episodes with their own seeds. In the dream (--in_dream) all lambda x trials episodes
-step the MDN-RNN together as one batch. Pommerman evolves a pair of controllers with two CMA-ES
-(thesis 3.1.4.3, Table 4.12; worldmodels/pommerman/team_stages.py).
+step the MDN-RNN together as one batch (`train_controller`).
+
+Pommerman evolves a pair of controllers with two CMA-ES, one per team member (`train_pair`;
+thesis 3.1.4.3, Table 4.12): candidate i of the first and candidate i of the second play as one
+team, --trials games, and both CMA-ES are told the pair's number of wins. The opponents are a frozen
+copy of the two current means, refreshed every --self_play_interval generations (`--opponent
+self-play`), or two SimpleAgents (`--opponent simple`); every --eval_interval generations the mean
+pair plays --eval_rollouts games against SimpleAgents (`worldmodels/pommerman/pair.py`).
 
     python controller.py --tag dtc/mdn-lstm
     python controller.py --tag cr0/mdn-lstm --cores 48
@@ -20,9 +26,7 @@ step the MDN-RNN together as one batch. Pommerman evolves a pair of controllers 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import re
 import time
 from pathlib import Path
 
@@ -37,6 +41,7 @@ from worldmodels.control.cmaes import CMAES
 from worldmodels.control.curriculum import Curriculum
 from worldmodels.control.dream import dream_returns, first_latents
 from worldmodels.control.policy import ControllerShape, controller_shape
+from worldmodels.control.snapshots import latest_snapshot, load_snapshot, save_snapshot
 from worldmodels.core import seeding
 from worldmodels.core.artefacts import load_npz, save_npz
 from worldmodels.core.cli import resolve
@@ -51,22 +56,22 @@ from worldmodels.core.records import Inputs, Status
 from worldmodels.core.settings import ControllerSettings
 from worldmodels.data.rollouts import rollout_ids, rollout_path
 from worldmodels.memory.mdnrnn import MODEL_FILE, load_model
-from worldmodels.pommerman.team_stages import train_pair, write_pair_sidecars
+from worldmodels.pommerman import pair
+from worldmodels.pommerman.team import MEMBERS, team_shape
 from worldmodels.vision.files import VISION_FILE, load_vision
 from worldmodels.vision.vae import tensor_to_frames
 
 STAGE = "controller"
 CONTROLLER_FILE = "controller.npz"
-SNAPSHOT = re.compile(r"snapshot_(\d{5})\.npz$")
-KEEP_SNAPSHOTS = 2
 COLUMNS = ["generation", "mean", "best", "worst", "std", "sigma", "max_timesteps", "eval_mean", "eval_std",
            "seconds"]
 
 
-def dream_starts(settings, starts: np.ndarray, generation: int, count: int):
+def dream_starts(settings, starts: np.ndarray, generation: int, count: int,
+                 key: tuple[int, ...] = seeding.CONTROLLER_DREAM_STARTS):
     """Per dreamed episode (candidate-major, --trials each): its generator and first latent, a random
     real rollout's first z plus --initial_z_noise (Table 4.6: z+ = N(0, 0.5))."""
-    rngs = [seeding.generator(settings.seed, seeding.CONTROLLER, 1, generation, c, t)
+    rngs = [seeding.generator(settings.seed, key, generation, c, t)
             for c in range(count) for t in range(settings.trials)]
     z0 = np.stack([starts[rng.integers(len(starts))] + settings.initial_z_noise * rng.standard_normal(starts.shape[1])
                    for rng in rngs])
@@ -88,7 +93,7 @@ def real_jobs(settings, shape, paths, candidates, seeds, cap) -> list[EpisodeJob
 
 def real_fitness(settings, executor, shape, paths, candidates, generation, cap) -> np.ndarray:
     """Mean real reward of each candidate over --trials episodes with seeds per (generation, trial)."""
-    seeds = [seeding.int_seed(settings.seed, seeding.CONTROLLER, 2, generation, t) for t in range(settings.trials)]
+    seeds = [seeding.int_seed(settings.seed, seeding.CONTROLLER_TRIALS, generation, t) for t in range(settings.trials)]
     jobs = real_jobs(settings, shape, paths, candidates, seeds, cap)
     rewards = np.zeros(len(jobs))
     for index, result in executor.map_unordered(run_episode, jobs):
@@ -98,44 +103,17 @@ def real_fitness(settings, executor, shape, paths, candidates, generation, cap) 
 
 def evaluate_mean(settings, executor, shape, paths, mean, generation) -> tuple[float, float]:
     """The current mean in the real environment over --eval_rollouts episodes (thesis Figure 5.2)."""
-    seeds = [seeding.int_seed(settings.seed, seeding.CONTROLLER, 3, generation, i)
+    seeds = [seeding.int_seed(settings.seed, seeding.CONTROLLER_EVAL, generation, i)
              for i in range(settings.eval_rollouts)]
     jobs = real_jobs(settings, shape, paths, mean[None], seeds, settings.max_episode_steps)
     rewards = np.array([r.reward for _, r in executor.map_unordered(run_episode, jobs)])
     return float(rewards.mean()), float(rewards.std())
 
 
-def latest_snapshot(folder: Path) -> Path | None:
-    snapshots = sorted(p for p in folder.glob("snapshot_*.npz") if SNAPSHOT.search(p.name))
-    return snapshots[-1] if snapshots else None
-
-
-def save_state(folder, es: CMAES, curriculum: Curriculum, history: list[dict], settings) -> None:
-    path = folder / f"snapshot_{es.generation:05d}.npz"
-    arrays = {f"cma/{k}": v for k, v in es.state_arrays().items()}
-    arrays["curriculum"] = np.asarray(json.dumps(dataclasses.asdict(curriculum)))
-    arrays["history"] = np.asarray(json.dumps(history))
-    save_npz(path, arrays, dataclasses.asdict(settings))
-    for old in sorted(folder.glob("snapshot_*.npz"))[:-KEEP_SNAPSHOTS]:
-        old.unlink()
-
-
-def load_state(path: Path, n: int) -> tuple[CMAES, Curriculum, list[dict]]:
-    data = load_npz(path)
-    try:
-        es = CMAES.from_state_arrays({k[4:]: v for k, v in data.items() if k.startswith("cma/")})
-    except ValueError as error:
-        raise UserError(f"{path}: not a controller snapshot ({error})") from error
-    if es.n != n:
-        raise UserError(f"{path}: a snapshot of {es.n} parameters, but these settings need {n}; "
-                        "pass --no_resume to start over")
-    return es, Curriculum(**json.loads(str(data["curriculum"]))), json.loads(str(data["history"]))
-
-
 def write_samples(settings, folder, vae, model, shape, mean, starts, generation) -> None:
     """GIFs of the mean controller in the dream and in the real environment (thesis 4.2.1.4)."""
     if settings.in_dream:
-        rngs, z0 = dream_starts(settings, starts, 10_000 + generation, 1)
+        rngs, z0 = dream_starts(settings, starts, generation, 1, seeding.CONTROLLER_DREAM_GIF)
         _, latents = dream_returns(model, shape, mean[None], z0[:1], settings.dream_max_len, settings.temperature,
                                    settings.done_threshold, rngs[:1], record=True)
         with torch.no_grad():
@@ -143,7 +121,7 @@ def write_samples(settings, folder, vae, model, shape, mean, starts, generation)
         write_gif(folder / "samples" / f"dream_{generation:05d}.gif", tensor_to_frames(decoded), fps=30, scale=4)
     env = make_env(settings.game, 64, settings.max_episode_steps)
     try:
-        seed = seeding.int_seed(settings.seed, seeding.CONTROLLER, 5, generation)
+        seed = seeding.int_seed(settings.seed, seeding.CONTROLLER_REAL_GIF, generation)
         result = play_episode(env, vae, model, shape, mean.astype(np.float32), seed, record=True)
     finally:
         env.close()
@@ -189,7 +167,7 @@ def write_sidecars(settings: ControllerSettings) -> None:
     """The missing reward curve and GIFs, from `controller.npz` and its log."""
     folder = stage_dir(settings, STAGE)
     if settings.game == "PommeTeamCompetition":
-        return write_pair_sidecars(settings, folder)
+        return pair.write_pair_sidecars(settings, folder)
     if not (folder / "rewards.png").exists():
         ys = ["best", "mean"] + (["eval_mean"] if settings.eval_interval else [])
         plot_log(folder / "log.csv", "generation", ys, folder / "rewards.png",
@@ -206,11 +184,9 @@ def write_sidecars(settings: ControllerSettings) -> None:
                   data["settings"]["generation"])
 
 
-def main(argv: list[str] | None = None) -> Path:
-    # 1. Settings; the Vision and Model it reads (thesis 3.1.4).
-    settings = resolve(STAGE, argv, __doc__)
-    if settings.game == "PommeTeamCompetition":  # the controller pair (thesis 3.1.4.3)
-        return train_pair(settings)
+def train_controller(settings: ControllerSettings) -> Path:
+    """Stage 4 for the pixel games: one controller, in the real game or in the dream (thesis 3.1.4)."""
+    # 1. The Vision and Model it reads.
     paths = (str(stage_dir(settings, "vision") / VISION_FILE), str(stage_dir(settings, "model") / MODEL_FILE))
     for path, stage in zip(paths, ("vision", "model"), strict=True):
         if not Path(path).exists():
@@ -238,11 +214,11 @@ def main(argv: list[str] | None = None) -> Path:
     # 2. CMA-ES from x0 ~ N(0, I) (thesis 3.1.4), or the latest snapshot.
     snapshot = Path(settings.resume_from) if settings.resume_from else latest_snapshot(folder)  # only read
     if snapshot is not None:
-        es, curriculum, history = load_state(snapshot, shape.parameters)
+        (es,), curriculum, history, _ = load_snapshot(snapshot, ("cma",), shape.parameters, "a controller snapshot")
         print(f"resuming from {snapshot} after generation {es.generation}")
     else:
-        x0 = seeding.generator(settings.seed, seeding.CONTROLLER, 0).standard_normal(shape.parameters)
-        es = CMAES(x0, settings.sigma_init, seed=seeding.generator(settings.seed, seeding.CONTROLLER, 6),
+        x0 = seeding.generator(settings.seed, seeding.CONTROLLER_X0).standard_normal(shape.parameters)
+        es = CMAES(x0, settings.sigma_init, seed=seeding.generator(settings.seed, seeding.CONTROLLER_CMAES),
                    lambda_=settings.lambda_, mu=settings.mu, diagonal=settings.diagonal, maximize=True)
         curriculum, history = Curriculum.from_setting(settings.curriculum), []
 
@@ -280,8 +256,8 @@ def main(argv: list[str] | None = None) -> Path:
             bar.update()
             bar.set_postfix(best=f"{row['best']:.0f}", mean=f"{row['mean']:.0f}", cap=cap)
             if es.generation % settings.snapshot_interval == 0:
-                save_state(folder, es, curriculum, history, settings)
-    save_state(folder, es, curriculum, history, settings)
+                save_snapshot(folder, {"cma": es}, curriculum, history, settings)
+    save_snapshot(folder, {"cma": es}, curriculum, history, settings)
 
     # 4. The controller, the record of what is complete, its reward curve and GIFs of it.
     (folder / "rewards.png").unlink(missing_ok=True)  # of an earlier run's log, if any
@@ -292,6 +268,110 @@ def main(argv: list[str] | None = None) -> Path:
     best = max(h["best"] for h in history) if history else math.nan
     print(f"controller after {es.generation} generations in {folder / CONTROLLER_FILE} (best mean reward {best:.1f})")
     return folder
+
+
+
+def save_pair(folder, optimizers, opponent, opponent_generation, curriculum, history, settings) -> None:
+    """The pair's snapshot: both CMA-ES (`cma0/`, `cma1/`) and the frozen opponent pair."""
+    save_snapshot(folder, {f"cma{m}": es for m, es in enumerate(optimizers)}, curriculum, history, settings,
+                  {"opponent": np.asarray(opponent, np.float64),
+                   "opponent_generation": np.asarray(opponent_generation, np.int64)})
+
+
+def train_pair(settings: ControllerSettings) -> Path:
+    """Stage 4 for Pommerman: the controller pair, two CMA-ES (thesis 3.1.4.3, Table 4.12)."""
+    # 1. The Vision and Model every agent uses.
+    team_shape(settings.weights_type, settings.controller_inputs, 1, 1)  # a bad --weights_type fails first
+    if settings.in_dream:
+        raise UserError("--in_dream: the Pommerman pair is evolved in the real game (Table 4.12); pass "
+                        "--no-in_dream")
+    if settings.generations is None and settings.target_cumulative_reward is None:
+        raise UserError("--generations and --target_cumulative_reward are both unset: give one to stop")
+    set_threads(1)
+    paths = pair.paths_of(settings)
+    shape = pair.shape_for(settings.weights_type, settings.controller_inputs, paths)
+    folder = prepare_stage(settings, STAGE, inputs(settings))
+
+    # 2. Two CMA-ES from x0 ~ N(0, I) each (thesis 3.1.4.3: each its own state), or the latest snapshot.
+    snapshot = Path(settings.resume_from) if settings.resume_from else latest_snapshot(folder)
+    if snapshot is not None:
+        optimizers, curriculum, history, data = load_snapshot(snapshot, ("cma0", "cma1"), shape.parameters,
+                                                              "a snapshot of a Pommerman controller pair",
+                                                              pair.SNAPSHOT_FIELDS)
+        if data["opponent"].shape[1] != shape.parameters:
+            raise UserError(f"{snapshot}: its frozen opponent has {data['opponent'].shape[1]} parameters per "
+                            f"member, but these settings need {shape.parameters}; pass --no_resume to start over")
+        opponent, opponent_generation = data["opponent"], int(data["opponent_generation"])
+        print(f"resuming from {snapshot} after generation {optimizers[0].generation}")
+    else:
+        optimizers = [CMAES(seeding.generator(settings.seed, seeding.PAIR_X0, m).standard_normal(
+                                shape.parameters), settings.sigma_init,
+                            seed=seeding.generator(settings.seed, seeding.PAIR_CMAES, m),
+                            lambda_=settings.lambda_, mu=settings.mu, diagonal=settings.diagonal, maximize=True)
+                      for m in range(MEMBERS)]
+        opponent = np.stack([es.mean for es in optimizers])  # the first frozen pair: the starting means
+        opponent_generation, curriculum, history = 0, Curriculum.from_setting(settings.curriculum), []
+
+    # 3. Generations: pair candidate i with candidate i, play, tell both the same wins.
+    limit = settings.max_episode_steps or pair.GAME_STEPS
+    target = settings.target_cumulative_reward
+    stragglers = None if settings.straggler_timeout == 0 else Stragglers(settings.straggler_timeout or None)
+    with make_executor(settings.cores, cluster=settings.cluster, stragglers=stragglers) as executor, \
+            CSVLog(folder / "log.csv", pair.COLUMNS, resume_after=("generation", optimizers[0].generation)) as log, \
+            tqdm(total=settings.generations, initial=optimizers[0].generation, unit="generation",
+                 desc="controller pair", dynamic_ncols=True) as bar:
+        while not any(es.stop(max_generations=settings.generations) for es in optimizers) and not (
+                target is not None and history and history[-1]["best"] >= target):
+            start = time.perf_counter()
+            generation = optimizers[0].generation
+            pairs = np.stack([es.ask() for es in optimizers], axis=1)  # (lambda, 2, n): pair i = candidates i
+            cap = curriculum.cap(limit)
+            fitness = pair.pair_fitness(settings, executor, paths, shape, pairs, opponent, generation, cap)
+            for member, es in enumerate(optimizers):
+                es.tell(pairs[:, member], fitness)  # the same fitness vector for both
+            curriculum.update(float(fitness.max()))
+            row = dict(generation=generation + 1, mean=float(fitness.mean()), best=float(fitness.max()),
+                       worst=float(fitness.min()), std=float(fitness.std()), sigma_0=optimizers[0].sigma,
+                       sigma_1=optimizers[1].sigma, max_timesteps=cap if cap is not None else "",
+                       opponent_generation=opponent_generation if settings.opponent == "self-play" else "",
+                       eval_win_rate="", eval_tie_rate="", eval_loss_rate="")
+            if settings.opponent == "self-play" and (generation + 1) % settings.self_play_interval == 0:
+                opponent, opponent_generation = np.stack([es.mean for es in optimizers]), generation + 1
+            if settings.eval_interval and (generation + 1) % settings.eval_interval == 0:
+                rates = pair.evaluate_pair(settings, executor, paths, shape, np.stack([es.mean for es in optimizers]),
+                                      generation + 1)
+                row |= {f"eval_{key}": rates[key] for key in ("win_rate", "tie_rate", "loss_rate")}
+            row["seconds"] = round(time.perf_counter() - start, 3)
+            history.append(row)
+            log.write(row)
+            bar.update()
+            bar.set_postfix(best=f"{row['best']:.0f}", mean=f"{row['mean']:.2f}", cap=cap)
+            if (generation + 1) % settings.snapshot_interval == 0:
+                save_pair(folder, optimizers, opponent, opponent_generation, curriculum, history, settings)
+    save_pair(folder, optimizers, opponent, opponent_generation, curriculum, history, settings)
+
+    # 4. The pair, the record of what is complete, its fitness curve and a GIF of it against SimpleAgents.
+    (folder / "rewards.png").unlink(missing_ok=True)  # of an earlier run's log, if any
+    means = np.stack([es.mean for es in optimizers]).astype(np.float32)
+    save_npz(folder / CONTROLLER_FILE,
+             {"mean": means, "best": np.stack([es.best_x for es in optimizers]).astype(np.float32)},
+             dataclasses.asdict(settings) | {"parameters": shape.parameters, "members": MEMBERS,
+                                             "generation": optimizers[0].generation})
+    finish_stage(folder, [CONTROLLER_FILE])
+    pair.write_pair_sidecars(settings, folder)
+    best = max(h["best"] for h in history) if history else math.nan
+    print(f"controller pair after {optimizers[0].generation} generations in {folder / CONTROLLER_FILE} "
+          f"(best: {best:.0f} wins out of {settings.trials})")
+    return folder
+
+
+def main(argv: list[str] | None = None) -> Path:
+    # 1. Settings (thesis 3.1.4; Tables 4.3, 4.6, 4.12).
+    settings = resolve(STAGE, argv, __doc__)
+    # 2.-4. The pair of controllers for Pommerman's team, one controller for the pixel games.
+    if settings.game == "PommeTeamCompetition":
+        return train_pair(settings)
+    return train_controller(settings)
 
 
 if __name__ == "__main__":

@@ -119,7 +119,7 @@ def load_episodes(settings: ModelSettings) -> list[Episode]:
 def split(episodes: list[Episode], fraction: float, seed: int) -> tuple[list[Episode], list[Episode]]:
     """Hold out a seeded share of the rollouts (at least one when there are two or more)."""
     held = min(len(episodes) - 1, max(1 if fraction > 0 else 0, round(fraction * len(episodes))))
-    order = seeding.generator(seed, seeding.MODEL, 2).permutation(len(episodes))
+    order = seeding.generator(seed, seeding.MODEL_HELD_OUT).permutation(len(episodes))
     return [episodes[i] for i in sorted(order[held:])], [episodes[i] for i in sorted(order[:held])]
 
 
@@ -157,8 +157,8 @@ def train_epoch(model, optimizer, episodes, settings: ModelSettings, epoch: int,
     """One epoch of teacher forcing with truncated backprop (thesis 3.1.3)."""
     lengths = np.array([len(e.actions) for e in episodes])
     batches = epoch_batches(lengths, settings.batch_size, settings.length_pool,
-                            seeding.generator(settings.seed, seeding.MODEL, 0, epoch))
-    rng = seeding.generator(settings.seed, seeding.MODEL, 1, epoch)  # z ~ N(mu, sigma), anew each epoch
+                            seeding.generator(settings.seed, seeding.MODEL_BATCHES, epoch))
+    rng = seeding.generator(settings.seed, seeding.MODEL_Z_SAMPLES, epoch)  # z ~ N(mu, sigma), anew each epoch
     sums, steps = np.zeros(3), 0
     for number, indices in enumerate(batches):
         batch = episode_batch([episodes[i] for i in indices], rng)
@@ -220,7 +220,7 @@ def prediction_collage(model, vae, episode: Episode, frames: np.ndarray, setting
     prediction, _ = model(torch.as_tensor(episode.mu[:n, None], device=device),
                           torch.as_tensor(episode.actions[:n, None], device=device))
     mixture = prediction.mixture
-    rng = seeding.generator(settings.seed, seeding.MODEL, 3)
+    rng = seeding.generator(settings.seed, seeding.MODEL_SAMPLES_GIF)
     uniforms, normals = draw(rng, n, settings.z_dim, mixture.logpi.shape[-2] == 1)
     z = sample_mixture(*(m[:, 0].cpu().numpy() for m in mixture), uniforms, normals, settings.sample_temperature)
     decoded = vae.decode(torch.as_tensor(z, dtype=torch.float32)).clamp(0, 1)
@@ -246,7 +246,7 @@ def frame_collage(model, episode: Episode, device, steps: int = 64) -> np.ndarra
 def dream_gif(model, vae, episode: Episode, settings: ModelSettings, path: Path, steps: int = 300) -> int:
     """A dream from a real first frame under the scripted actions (thesis 4.2.1.3); returns its length."""
     actions = scripted_actions(settings.game, steps)[:, None]
-    rng = seeding.generator(settings.seed, seeding.MODEL, 4)
+    rng = seeding.generator(settings.seed, seeding.MODEL_DREAM_GIF)
     z, alive = dream(model, episode.mu[:1], actions, settings.sample_temperature, rng)
     length = int(alive[:, 0].sum())
     decoded = vae.decode(torch.as_tensor(z[:length, 0])).clamp(0, 1)

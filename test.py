@@ -9,8 +9,10 @@ Writes  DATA_DIR/GAME/EXPERIMENT/test/
 `--rollouts` episodes in parallel worker processes, each with its own seed; the mean, standard
 deviation, best and worst cumulative reward are printed as a table beside the random agent's when
 that has been tested. The random agent (thesis 4.1.1.5) uses the trained Vision and Model with
-controller weights drawn from N(0, 1), new ones for every episode. Pommerman tests the controller
-pair's win rate against SimpleAgents (thesis 4.3.1.5; worldmodels/pommerman/team_stages.py).
+controller weights drawn from N(0, 1), new ones for every episode (`test_agent`). Pommerman tests
+the controller pair's win rate against two SimpleAgents (`test_pair`; thesis 4.3.1.5): the trained
+pair and the random pair play the same games, and their wins, ties and losses are printed side by
+side.
 
     python test.py --tag dtc/mdn-lstm
     python test.py --tag dtc/mdn-lstm --random_agent
@@ -38,7 +40,8 @@ from worldmodels.core.media import write_gif
 from worldmodels.core.records import Inputs, Status
 from worldmodels.core.settings import ControllerSettings, TestSettings
 from worldmodels.memory.mdnrnn import MODEL_FILE
-from worldmodels.pommerman.team_stages import is_team_folder, pair_win_rate, print_win_rates
+from worldmodels.pommerman import pair
+from worldmodels.pommerman.team import MEMBERS, TeamJob, run_team_game, tally, trial_setup
 from worldmodels.vision.files import VISION_FILE
 
 STAGE = "test"
@@ -66,7 +69,7 @@ def shape_of(settings: TestSettings, controller: dict) -> ControllerShape:
 def candidate(settings: TestSettings, shape: ControllerShape, episode: int) -> np.ndarray:
     """The parameters the episode is played with: the trained mean, or N(0, 1) for the random agent."""
     if settings.random_agent:
-        return seeding.generator(settings.seed, seeding.TEST, 1, episode).standard_normal(
+        return seeding.generator(settings.seed, seeding.TEST_RANDOM_AGENT, episode).standard_normal(
             shape.parameters).astype(np.float32)
     path = stage_dir(settings, "controller") / CONTROLLER_FILE
     if not path.exists():
@@ -82,8 +85,8 @@ def summary(rewards: np.ndarray) -> dict:
 
 def print_table(folder: Path) -> None:
     """The results of the agent and of the random agent, side by side (thesis Tables 5.1, 5.2)."""
-    if is_team_folder(folder):
-        return print_win_rates(folder)
+    if pair.is_team_folder(folder):
+        return pair.print_win_rates(folder)
     print(f"\n{'agent':<16}{'episodes':>9}{'mean':>10}{'std':>9}{'best':>9}{'worst':>9}")
     for name, file in (("random agent", "random_agent.npz"), ("trained agent", "results.npz")):
         if (folder / file).exists():
@@ -128,14 +131,9 @@ def is_complete(settings: TestSettings) -> bool:
     return status(settings).complete
 
 
-def main(argv: list[str] | None = None) -> dict:
-    # 1. Settings, and the Vision, Model and Controller to test.
-    settings = resolve(STAGE, argv, __doc__)
-    if settings.game == "PommeTeamCompetition":  # the pair's win rate against SimpleAgents (thesis 4.3.1.5)
-        stats = pair_win_rate(settings, controller_settings(settings), inputs(settings), record_name(settings))
-        finish_stage(stage_dir(settings, STAGE), [f"{result_name(settings)}.npz", *gif_names(settings)],
-                     record_name(settings))
-        return stats
+def test_agent(settings: TestSettings) -> dict:
+    """Stage 5 for the pixel games: the agent's cumulative reward over --rollouts episodes."""
+    # 1. The Vision, Model and Controller to test.
     vision_path = stage_dir(settings, "vision") / VISION_FILE
     model_path = stage_dir(settings, "model") / MODEL_FILE
     for path, stage in ((vision_path, "vision"), (model_path, "model")):
@@ -148,7 +146,7 @@ def main(argv: list[str] | None = None) -> dict:
     folder = prepare_stage(settings, STAGE, inputs(settings), record_name(settings), resumable=False)
 
     # 2. Play --rollouts episodes in parallel, each with its own seed.
-    seeds = [seeding.int_seed(settings.seed, seeding.TEST, 0, i) for i in range(settings.rollouts)]
+    seeds = [seeding.int_seed(settings.seed, seeding.TEST_EPISODES, i) for i in range(settings.rollouts)]
     jobs = [EpisodeJob(str(vision_path), str(model_path), shape, candidate(settings, shape, i), seeds[i],
                        settings.max_episode_steps, record=i < settings.record) for i in range(settings.rollouts)]
     results = {}
@@ -171,6 +169,66 @@ def main(argv: list[str] | None = None) -> dict:
     finish_stage(folder, [f"{result_name(settings)}.npz", *gif_names(settings)], record_name(settings))
     print_table(folder)
     return stats
+
+
+
+def test_pair(settings: TestSettings) -> dict:
+    """Stage 5 for Pommerman: the pair's win rate against two SimpleAgents over --rollouts games
+    (thesis 4.3.1.5); with --random_agent a pair of N(0, 1) weights, new for every game."""
+    # 1. The pair to test.
+    controller = controller_settings(settings)
+    paths = pair.paths_of(settings)
+    shape = pair.shape_for(controller["weights_type"], controller.get("controller_inputs"), paths)
+    n = shape.parameters
+    if settings.random_agent:  # thesis 5.3.1: "a randomly initialized team"; new weights every game
+        pairs = [seeding.generator(settings.seed, seeding.PAIR_TEST_RANDOM, i).standard_normal((MEMBERS, n))
+                 for i in range(settings.rollouts)]
+    else:
+        path = stage_dir(settings, "controller") / CONTROLLER_FILE
+        if not path.exists():
+            raise UserError(f"{path}: no trained controller; run controller.py first (or test --random_agent)")
+        pairs = [load_npz(path, {"mean": Field(np.float32, (MEMBERS, n))})["mean"]] * settings.rollouts
+    folder = prepare_stage(settings, STAGE, inputs(settings), record_name(settings), resumable=False)
+
+    # 2. Every game against two SimpleAgents, its board, sides and corners seeded by its number.
+    setups = [trial_setup(settings.seed, seeding.PAIR_TEST_GAMES, i) for i in range(settings.rollouts)]
+    jobs = [TeamJob(*paths, shape, pairs[i].astype(np.float32), setups[i], "simple", None, None,
+                    settings.max_episode_steps or pair.GAME_STEPS, record=i < settings.record)
+            for i in range(settings.rollouts)]
+    name = result_name(settings)
+    results = {}
+    with make_executor(settings.cores, len(jobs)) as executor:
+        for i, result in tqdm(executor.map_unordered(run_team_game, jobs), total=len(jobs), unit="game",
+                              desc=f"test ({'random pair' if settings.random_agent else 'trained pair'})",
+                              dynamic_ncols=True):
+            results[i] = result
+            if result.frames is not None:
+                write_gif(folder / "samples" / f"{'random_pair' if settings.random_agent else 'pair'}_{i:04d}.gif",
+                          result.frames[:, ::2, ::2], fps=8)
+
+    # 3. The win rates, and the results on disk.
+    results = [results[i] for i in range(len(jobs))]
+    rewards = np.array([r.reward for r in results], np.float32)
+    stats = tally([r.outcome for r in results]) | {
+        "episodes": len(results), "mean": float(rewards.mean()), "std": float(rewards.std()),
+        "best": float(rewards.max()), "worst": float(rewards.min())}
+    save_npz(folder / f"{name}.npz",
+             {"rewards": rewards, "steps": np.array([r.steps for r in results], np.int64),
+              "seeds": np.array([s.env_seed for s in setups], np.int64),
+              "outcomes": np.array([r.outcome for r in results], np.int64), "summary": np.asarray(json.dumps(stats))},
+             dataclasses.asdict(settings))
+    finish_stage(folder, [f"{name}.npz", *gif_names(settings)], record_name(settings))
+    pair.print_win_rates(folder)
+    return stats
+
+
+def main(argv: list[str] | None = None) -> dict:
+    # 1. Settings (thesis 3.1.5; 4.1.1.5, 4.2.1.5, 4.3.1.5).
+    settings = resolve(STAGE, argv, __doc__)
+    # 2.-3. The pair's win rate for Pommerman's team, the agent's rewards for the pixel games.
+    if settings.game == "PommeTeamCompetition":
+        return test_pair(settings)
+    return test_agent(settings)
 
 
 if __name__ == "__main__":

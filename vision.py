@@ -130,7 +130,7 @@ def train(settings: VisionSettings, folder: Path, paths: list[Path], device: tor
     torch.manual_seed(settings.seed)  # the initial weights
     vae = build_vision(to_dict(settings)).to(device).to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(vae.parameters(), lr=settings.learning_rate)
-    generator = torch.Generator(device).manual_seed(seeding.int_seed(settings.seed, seeding.VISION, 2))
+    generator = torch.Generator(device).manual_seed(seeding.int_seed(settings.seed, seeding.VISION_TRAINING))
     fresh = {"epoch": 0, "chunk": 0, "batch": 0, "iteration": 0}
     snapshot, progress = resume_training(settings, folder, vae, optimizer, generator, fresh)
 

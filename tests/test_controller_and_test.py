@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import shutil
 
 import numpy as np
@@ -225,4 +226,5 @@ def test_the_done_probability_is_calibrated_for_the_positive_weight():
     optimizer.step(closure)
     assert torch.sigmoid(logit).item() > 0.7  # the raw head would call this step a death
     assert model.done_probability(logit.detach()).item() == pytest.approx(0.2, abs=1e-3)
-    assert MDNRNN(2, 1, 4, 1, predict_done=True).done_probability(torch.zeros(1)).item() == 0.5
+    assert MDNRNN(2, 1, 4, 1, predict_done=True, done_pos_weight=1.0).done_probability(torch.zeros(1)).item() == 0.5
+    assert MDNRNN(2, 1, 4, 1, predict_done=True).done_log_weight == pytest.approx(math.log(10.0))  # the default

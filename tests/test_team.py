@@ -30,7 +30,7 @@ from worldmodels.core.cli import resolve
 from worldmodels.core.errors import UserError
 from worldmodels.core.logs import read_log
 from worldmodels.memory.mdnrnn import MDNRNN
-from worldmodels.pommerman import team, team_stages
+from worldmodels.pommerman import pair, team
 from worldmodels.pommerman.team import (
     LOSS,
     TIE,
@@ -79,7 +79,7 @@ def stand_ins():
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(team, "load_agent_models", stand_in_models)
         # No Vision or Model files to record as the stages' inputs (`worldmodels.core.records`).
-        patch.setattr(team_stages, "agent_inputs", lambda settings: {})
+        patch.setattr(controller_stage, "inputs", lambda settings: {})
         patch.setattr(test_stage, "inputs", lambda settings: {})
         yield stand_in_models("", "")
 
@@ -111,18 +111,19 @@ def test_the_pairs_controller_is_table_4_12s():
 
 
 def test_corners_are_randomised_within_the_team_and_seeded():
-    setups = [trial_setup(7, 4, 10, 0, t) for t in range(64)]
+    setups = [trial_setup(7, seeding.PAIR_TRIALS, 0, t) for t in range(64)]
     assert {s.team_slots for s in setups} == {(0, 2), (2, 0), (1, 3), (3, 1)}  # both sides, both orders
     for s in setups:
         assert {s.team_slots[0] % 2, s.team_slots[1] % 2} == {s.team_slots[0] % 2}  # partners kitty-corner
         assert set(s.team_slots) | set(s.opponent_slots) == {0, 1, 2, 3}
     assert len({s.env_seed for s in setups}) == 64
-    assert trial_setup(7, 4, 10, 0, 3) == setups[3] and trial_setup(8, 4, 10, 0, 3) != setups[3]
+    assert trial_setup(7, seeding.PAIR_TRIALS, 0, 3) == setups[3]
+    assert trial_setup(8, seeding.PAIR_TRIALS, 0, 3) != setups[3]
 
 
 def test_the_same_seed_gives_the_same_game_whatever_was_played_before(stand_ins):
     vision, model = stand_ins
-    jobs = [job(random_pair(i), trial_setup(0, 4, 10, 0, i), opponent) for i, opponent in
+    jobs = [job(random_pair(i), trial_setup(0, seeding.PAIR_TRIALS, 0, i), opponent) for i, opponent in
             enumerate(["simple", "simple", "self-play", "simple"])]
     jobs[2] = job(random_pair(2), jobs[2].setup, "self-play", random_pair(9))
     env = PommeTeamCompetition()
@@ -143,7 +144,7 @@ def test_simple_agents_play_the_opponents_from_their_own_generators(stand_ins, m
         return real_step(self, actions)
 
     monkeypatch.setattr(PommeTeamCompetition, "step", step)
-    setup = trial_setup(0, 4, 10, 0, 5)
+    setup = trial_setup(0, seeding.PAIR_TRIALS, 0, 5)
     result = play_team_game(PommeTeamCompetition(), vision, model, job(random_pair(5), setup))
     monkeypatch.undo()
     assert len(recorded) == result.steps > 10
@@ -193,14 +194,15 @@ def test_the_outcome_is_the_teams(stand_ins, info, team_slots, outcome, reward):
 
 def test_a_game_cut_by_the_curriculum_is_undecided(stand_ins):
     vision, model = stand_ins
-    result = play_team_game(PommeTeamCompetition(), vision, model, job(random_pair(0), trial_setup(0, 1), cap=3))
+    setup = trial_setup(0, seeding.PAIR_TRIALS, 0, 0)
+    result = play_team_game(PommeTeamCompetition(), vision, model, job(random_pair(0), setup, cap=3))
     assert (result.outcome, result.reward, result.steps) == (TIE, 0.0, 3)
 
 
 def test_survival_is_the_share_of_steps_each_member_outlived(stand_ins, monkeypatch):
     """`GameResult.survival`, counted here from the game's own `alive` lists after every step."""
     vision, model = stand_ins
-    setup = trial_setup(0, 4, 10, 0, 7)
+    setup = trial_setup(0, seeding.PAIR_TRIALS, 0, 7)
     alive_after = []
     real_step = PommeTeamCompetition.step
 
@@ -228,13 +230,13 @@ def test_wins_plus_survival_orders_equal_wins_by_survival_only(monkeypatch):
         return [GameResult(games[int(j.team[0, 0])][t % 2][0], 0.0, 10, 0.0, None, games[int(j.team[0, 0])][t % 2][1])
                 for t, j in enumerate(jobs)]
 
-    monkeypatch.setattr(team_stages, "play_games", play)
+    monkeypatch.setattr(pair, "play_games", play)
     pairs = np.zeros((4, 2, 3))
     pairs[:, 0, 0] = np.arange(4)
     fitness = {}
     for name in ("wins", "wins+survival"):
         settings = resolve("controller", [*SMOKE, "--trials", "2", "--pair_fitness", name, "--opponent", "simple"])
-        fitness[name] = team_stages.pair_fitness(settings, None, ("v", "m"), shape(), pairs, pairs[0], 0, None)
+        fitness[name] = pair.pair_fitness(settings, None, ("v", "m"), shape(), pairs, pairs[0], 0, None)
     assert fitness["wins"].tolist() == [1, 1, 0, 2]  # Table 4.12
     assert fitness["wins+survival"] == pytest.approx([1 + 0.5 * 0.15, 1 + 0.5 * 0.85, 0.5, 2.0])
     assert np.argsort(fitness["wins+survival"]).tolist() == [2, 0, 1, 3]  # a win outranks any survival
@@ -259,7 +261,7 @@ class Spy:
     def __init__(self, monkeypatch):
         self.games: list[list[tuple[TeamJob, GameResult]]] = []
         self.tells: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-        real_play, real_tell = team_stages.play_games, CMAES.tell
+        real_play, real_tell = pair.play_games, CMAES.tell
 
         def play_games(executor, jobs):
             results = real_play(executor, jobs)
@@ -271,7 +273,7 @@ class Spy:
             real_tell(es, solutions, fitnesses)
             self.tells.setdefault(id(es), []).append((np.array(solutions), np.array(fitnesses), es.mean.copy()))
 
-        monkeypatch.setattr(team_stages, "play_games", play_games)
+        monkeypatch.setattr(pair, "play_games", play_games)
         monkeypatch.setattr(CMAES, "tell", tell)
 
 
@@ -318,7 +320,7 @@ def test_self_play_refreshes_the_frozen_pair_every_interval(stand_ins, data_dir,
                                     "--self_play_interval", "2", "--eval_interval", "0"])
     first, second = spy.tells.values()
     means_after = {g + 1: np.stack([first[g][2], second[g][2]]).astype(np.float32) for g in range(5)}
-    start = np.stack([seeding.generator(0, seeding.CONTROLLER, team_stages.X0, m).standard_normal(shape().parameters)
+    start = np.stack([seeding.generator(0, seeding.PAIR_X0, m).standard_normal(shape().parameters)
                       for m in range(2)]).astype(np.float32)  # x0 of each member
     expected = [start, start, means_after[2], means_after[2], means_after[4]]  # generations 1..5
     for games, frozen in zip(spy.games, expected, strict=True):
@@ -332,7 +334,7 @@ def test_a_killed_run_resumes_to_the_same_pair(stand_ins, tmp_path, monkeypatch,
     argv = [*SMOKE, "--opponent", opponent, "--generations", "5", "--self_play_interval", "2",
             "--snapshot_interval", "1", "--curriculum", "20,10", "--max_episode_steps", "60"]
     whole = controller_stage.main([*argv, "--data_dir", str(tmp_path / "whole")])
-    resumed = interrupted_then_resumed(monkeypatch, team_stages, "pair_fitness", 4,  # in generation 4
+    resumed = interrupted_then_resumed(monkeypatch, pair, "pair_fitness", 4,  # in generation 4
                                        lambda: controller_stage.main([*argv, "--data_dir", str(tmp_path / "broken")]))
     assert_same_arrays(load_npz(whole / "controller.npz"), load_npz(resumed / "controller.npz"))
     a, b = load_npz(whole / "snapshot_00005.npz"), load_npz(resumed / "snapshot_00005.npz")
@@ -364,13 +366,13 @@ def test_weights_type_2_on_the_command_line_exits_2_with_one_line(tmp_path):
 
 def test_win_rates_are_counted_from_the_outcomes(stand_ins, data_dir, monkeypatch, capsys):
     outcomes = [WIN, TIE, LOSS, WIN, LOSS]  # by game: 2 wins, 1 tie, 2 losses
-    seeds = [trial_setup(0, seeding.TEST, team_stages.TEST_GAME, i).env_seed for i in range(5)]
+    seeds = [trial_setup(0, seeding.PAIR_TEST_GAMES, i).env_seed for i in range(5)]
 
     def scripted(j: TeamJob) -> GameResult:
         outcome = outcomes[seeds.index(j.setup.env_seed)]
         return GameResult(outcome, 1.0 if outcome == WIN else -1.0, 10, 0.0)
 
-    monkeypatch.setattr(team_stages, "run_team_game", scripted)
+    monkeypatch.setattr(test_stage, "run_team_game", scripted)
     stats = test_stage.main([*SMOKE, "--data_dir", str(data_dir), "--rollouts", "5", "--random_agent"])
     assert (stats["games"], stats["wins"], stats["ties"], stats["losses"]) == (5, 2, 1, 2)
     assert stats["win_rate"] == 0.4 and stats["tie_rate"] == 0.2 and stats["loss_rate"] == 0.4

@@ -53,7 +53,6 @@ from worldmodels.data.state_frames import PARTS, decode, part_correct, random_ex
 from worldmodels.memory.mdnrnn import MODEL_FILE, load_model
 
 GAME = "PommeTeamCompetition"
-FRESH = 10  # seeding.TEST sub-key of this test's games (test.py uses 0 and 1)
 KINDS = ("lstm", "dnc")
 RESULTS = "dnc_vs_lstm"
 
@@ -291,7 +290,7 @@ def main(argv: list[str] | None = None) -> Path:
     policy = rollout_policy(settings, models["lstm"][1])
 
     # 2. Fresh random games, seeded apart from every training rollout (thesis 4.3.2.2).
-    fresh = seeding.int_seed(settings.seed, seeding.TEST, FRESH)
+    fresh = seeding.int_seed(settings.seed, seeding.DNC_VS_LSTM_GAMES)
     jobs = [(game, fresh, policy) for game in range(settings.rollouts)]
     games: list = [None] * len(jobs)
     with make_executor(settings.cores, len(jobs)) as executor, \

@@ -33,8 +33,6 @@ from worldmodels.data.random_policy import RandomPolicy
 from worldmodels.memory.mdnrnn import MODEL_FILE, load_model
 
 CSV = "dream_check.csv"
-# Key of the draws, under seeding.CONTROLLER: far from the generations' keys.
-CHECK_KEY = 90
 
 
 def policy_names(game: str) -> tuple[str, ...]:
@@ -114,14 +112,14 @@ def check(model, game: str, starts: np.ndarray, executor, episodes: int, dream_m
     """Survival of each open-loop policy over `episodes` dreams (from random real first latents
     `starts` (N, z) plus noise, as the controller's dreams start) and `episodes` real games."""
     names = policy_names(game)
-    jobs = [(game, name, seeding.int_seed(seed, seeding.CONTROLLER, CHECK_KEY, p, e), max_episode_steps)
+    jobs = [(game, name, seeding.int_seed(seed, seeding.DREAM_CHECK, p, e), max_episode_steps)
             for p, name in enumerate(names) for e in range(episodes)]
     real = np.zeros(len(jobs))
     for index, steps in executor.map_unordered(real_survival, jobs):
         real[index] = steps
     rows = []
     for p, name in enumerate(names):
-        rng = seeding.generator(seed, seeding.CONTROLLER, CHECK_KEY, p, episodes)
+        rng = seeding.generator(seed, seeding.DREAM_CHECK, p, episodes)
         z0 = starts[rng.integers(len(starts), size=episodes)]
         z0 = (z0 + initial_z_noise * rng.standard_normal(z0.shape)).astype(np.float32)
         actions = np.stack([policy_actions(game, name, dream_max_len, rng) for _ in range(episodes)], axis=1)

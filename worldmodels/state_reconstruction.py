@@ -57,7 +57,7 @@ BASELINE = "most common value"  # the column of the trivial reconstruction: ever
 def fresh_states(seed: int, games: int, rollouts: dict) -> np.ndarray:
     """Every frame of the four views of `games` new random games, played with the policy and cap of the
     rollouts whose settings are `rollouts`: (N, 375) uint8."""
-    fresh = seeding.int_seed(seed, seeding.VISION, 3)  # stage 1 derives its games from `seed` itself
+    fresh = seeding.int_seed(seed, seeding.RECONSTRUCTION_GAMES)  # stage 1 derives its games from `seed` itself
     return np.concatenate([view["states"] for game in range(games) for view in play_random_game(
         game, fresh, rollouts["max_episode_steps"], rollouts["repeat_probability"],
         rollouts["balance_no_actions"], rollouts["force_actions"])])

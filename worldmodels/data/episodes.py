@@ -50,7 +50,7 @@ class FrameStream:
 
     def plan(self, epoch: int) -> list[list[int]]:
         """The rollouts of each chunk of `epoch`, in the epoch's shuffled order."""
-        order = seeding.generator(self.seed, seeding.VISION, 0, epoch).permutation(len(self.paths))
+        order = seeding.generator(self.seed, seeding.VISION_FILE_ORDER, epoch).permutation(len(self.paths))
         return [order[i:i + self.chunk_rollouts].tolist() for i in range(0, len(order), self.chunk_rollouts)]
 
     def batches_in_chunk(self, chunk: list[int]) -> int:
@@ -87,7 +87,7 @@ class FrameStream:
                 result["frames"] = self._load(plan[c])
             prefetch(c + 1)
             frames = result["frames"]
-            order = seeding.generator(self.seed, seeding.VISION, 1, epoch, c).permutation(len(frames))
+            order = seeding.generator(self.seed, seeding.VISION_FRAME_ORDER, epoch, c).permutation(len(frames))
             first = start_batch if c == start_chunk else 0
             for b in range(first, math.ceil(len(frames) / self.batch_size)):
                 yield Batch(epoch, c, b, frames[order[b * self.batch_size:(b + 1) * self.batch_size]])

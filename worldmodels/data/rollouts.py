@@ -85,8 +85,8 @@ class RolloutResult:
 
 def rollout_seeds(seed: int, rollout_id: int) -> tuple[int, np.random.Generator]:
     """The environment's reset seed and the policy's generator for rollout `rollout_id`."""
-    env_seed = seeding.int_seed(seed, seeding.RANDOM_ROLLOUTS, rollout_id, 0)
-    return env_seed, seeding.generator(seed, seeding.RANDOM_ROLLOUTS, rollout_id, 1)
+    env_seed = seeding.int_seed(seed, seeding.ROLLOUT, rollout_id, 0)
+    return env_seed, seeding.generator(seed, seeding.ROLLOUT, rollout_id, 1)
 
 
 _ENVS: dict[tuple, object] = {}

@@ -28,7 +28,12 @@ from dnc import DNC
 from worldmodels.core.artefacts import load_npz
 from worldmodels.core.checkpoints import load_module
 from worldmodels.core.errors import UserError
+from worldmodels.core.settings import ModelSettings
 from worldmodels.memory.mdn import MDNHead, Mixture, mdn_nll
+
+DONE_POS_WEIGHT = ModelSettings.done_pos_weight
+"""The weight of the positive class in the done loss, where none is given: the setting's default
+(Ha and Schmidhuber 2018), one value for the loss, the module and old files."""
 
 
 class LSTMState(NamedTuple):
@@ -104,7 +109,7 @@ class MDNRNN(nn.Module):
     def __init__(self, z_dim: int, action_dim: int, hidden_dim: int = 256, mixtures: int = 5,
                  layout: str = "per_dimension", model_type: str = "lstm", predict_done: bool = False,
                  memory_slots: int = 256, memory_width: int = 64, read_heads: int = 4, sparse_k: int = 0,
-                 output: str = "mdn", done_pos_weight: float = 1.0, memory_checkpoint: int = 0):
+                 output: str = "mdn", done_pos_weight: float = DONE_POS_WEIGHT, memory_checkpoint: int = 0):
         super().__init__()
         self.z_dim, self.action_dim, self.hidden_dim = z_dim, action_dim, hidden_dim
         self.model_type, self.output = model_type, output
@@ -150,7 +155,7 @@ class MDNRNN(nn.Module):
 
 
 def model_loss(prediction: Prediction, target: torch.Tensor, done: torch.Tensor | None, mask: torch.Tensor,
-               done_pos_weight: float = 10.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+               done_pos_weight: float = DONE_POS_WEIGHT) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The training loss over the valid steps: (total, prediction loss, done loss), batch means.
 
     prediction loss: the MDN's NLL of z_{t+1} summed over dimensions (eq. 3.1), or for an MSE model the
@@ -184,7 +189,7 @@ def build_model(settings: dict) -> MDNRNN:
     return MDNRNN(settings["z_dim"], settings["action_dim"], settings["hidden_dim"], settings["mixtures"],
                   settings["mixture_layout"], settings["model_type"], settings["predict_done"],
                   settings["memory_slots"], settings["memory_width"], settings["read_heads"],
-                  settings["sparse_k"], settings["model_output"], settings.get("done_pos_weight", 1.0),
+                  settings["sparse_k"], settings["model_output"], settings.get("done_pos_weight", DONE_POS_WEIGHT),
                   settings.get("memory_checkpoint", 0))
 
 

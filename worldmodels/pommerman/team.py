@@ -59,11 +59,11 @@ class TrialSetup:
     opponent_seeds: tuple[int, int]  # the SimpleAgents' random.Random seeds, by opponent member
 
 
-def trial_setup(seed: int, *key: int) -> TrialSetup:
-    """The game of `key` under `seed`: the board, the team's side and each side's corners, drawn at
-    random (thesis 3.1.4.3: "the locations of the agents were randomized, within the team, and on
-    the board")."""
-    rng = seeding.generator(seed, *key)
+def trial_setup(seed: int, key: tuple[int, ...], *items: int) -> TrialSetup:
+    """The game of `key` (a name of `seeding`) and `items` under `seed`: the board, the team's side
+    and each side's corners, drawn at random (thesis 3.1.4.3: "the locations of the agents were
+    randomized, within the team, and on the board")."""
+    rng = seeding.generator(seed, key, *items)
     env_seed = int(rng.integers(2**31))
     side = int(rng.integers(2))  # 0: the team is agents 0 and 2; 1: agents 1 and 3
     team = (side, side + 2) if rng.integers(2) == 0 else (side + 2, side)
