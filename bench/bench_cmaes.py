@@ -1,7 +1,7 @@
 """CMA-ES `tell` time per generation: ours (worldmodels/control/cmaes.py) against pycma in the same
 process.
 
-Two cases of issue 5's benchmark, population lambda = 64 with mu = 1/4 as in the thesis:
+Two cases, population lambda = 64 with mu = 1/4 as in the thesis:
 - n = 1,088 (the Take Cover controller, Table 4.6) with the full covariance;
 - n = 8,400 (the Pommerman controller) with the diagonal covariance (sep-CMA).
 pycma (`pip install cma`) runs with the same settings and CSA step size (it would use TPA above 300

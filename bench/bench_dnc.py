@@ -1,4 +1,4 @@
-"""Benchmark the DNC: forward+backward time and activation memory per timestep (issue 3).
+"""Benchmark the DNC: forward+backward time and activation memory per timestep.
 
 Configurations: B = 1 and 32 with N = 256, W = 64, R = 4, hidden 256 (the thesis's sizes), the
 dense link and the sparse link with K = 8, each also with the memory kept every
@@ -394,7 +394,7 @@ def main(argv=None) -> int:
     dense32, d4, s4 = get("N=256 dense (fused)", 32), get("N=1024 dense (fused)", 32), get("N=1024 sparse K=8", 32)
     s256 = get("N=256 sparse K=8", 32)
     d256c, s256c = get(f"N=256 dense, checkpoint {S}", 32), get(f"N=256 sparse K=8, checkpoint {S}", 32)
-    print("\ntargets (issue 3, 2 CPU cores):")
+    print("\ntargets (2 CPU cores):")
     def verdict(ok):
         return "met" if ok else "NOT met"
 

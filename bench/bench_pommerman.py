@@ -15,7 +15,7 @@ Prints, single process:
   the engine, state for state, on the benchmark's own games before it is timed.
 
 For scale: the original playground runs about 475 steps/s with four SimpleAgents on this
-machine (issue 6); the target is at least 5,000 engine steps/s with random actions.
+machine; the target is at least 5,000 engine steps/s with random actions.
 """
 
 from __future__ import annotations

@@ -171,6 +171,23 @@ def test_latents_of_the_wrong_size_are_named(latents, tmp_path):
         model_stage.main([*SMOKE, "--data_dir", str(data_dir)])
 
 
+@pytest.mark.parametrize("fused", [True, False])
+def test_a_diverged_mdn_dnc_gives_a_nan_loss_on_either_layer(fused):
+    """A DNC whose interface is not finite (a diverged model) makes the loss NaN, on the fast layer as on
+    the reference, so the stage stops with its NaN error (below) instead of training on clipped values."""
+    torch.manual_seed(0)
+    net = MDNRNN(4, 2, model_type="dnc", predict_done=True, **TINY)
+    net.core.dnc.fused = fused
+    z, a, target = torch.randn(5, 3, 4), torch.rand(5, 3, 2), torch.randn(5, 3, 4)
+    done, mask = torch.zeros(5, 3, dtype=torch.bool), torch.ones(5, 3, dtype=torch.bool)
+    assert torch.isfinite(model_loss(net(z, a)[0], target, done, mask)[0])
+    with torch.no_grad():
+        net.core.dnc.interface.bias[0] = float("nan")
+    loss = model_loss(net(z, a)[0], target, done, mask)[0]
+    assert torch.isnan(loss)
+    loss.backward()  # and backward runs (the stage checks the loss before its update)
+
+
 def test_a_nan_loss_stops_with_the_epoch_and_batch_and_keeps_the_snapshot(latents, tmp_path, monkeypatch):
     data_dir = fresh(latents, tmp_path)
     folder = model_stage.main([*SMOKE, "--data_dir", str(data_dir), "--epoch", "1"])
