@@ -45,12 +45,13 @@ PAIR_TRIALS = (CONTROLLER, 10)  # + generation, trial: the pair's games
 PAIR_EVAL = (CONTROLLER, 11)  # + generation, game: the mean pair against SimpleAgents
 PAIR_GIF = (CONTROLLER, 12)  # + generation: the mean pair's game in samples/
 DREAM_CHECK = (CONTROLLER, 90)  # + policy, episode: the dream check's games and dreams
-# Stage 5 (test.py, worldmodels/pommerman/pair.py, worldmodels/dnc_vs_lstm.py)
+# Stage 5 and the reports (test.py, worldmodels/pommerman/pair.py, worldmodels/dnc_vs_lstm.py, compare.py)
 TEST_EPISODES = (TEST, 0)  # + episode: the test episodes' seeds
 TEST_RANDOM_AGENT = (TEST, 1)  # + episode: the random agent's weights
 PAIR_TEST_GAMES = (TEST, 2)  # + game: the pair's test games
 PAIR_TEST_RANDOM = (TEST, 3)  # + game: the random pair's weights
 DNC_VS_LSTM_GAMES = (TEST, 10)  # the fresh games of the dnc-vs-lstm test
+REPORT_BOOTSTRAP = (TEST, 20)  # + interval: the resamples of a comparison's bootstrap (worldmodels/compare.py)
 
 KEYS: dict[str, tuple[int, ...]] = {name: value for name, value in dict(globals()).items()
                                     if name.isupper() and isinstance(value, tuple)}
