@@ -7,6 +7,7 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from worldmodels.core import tensorboard
 from worldmodels.core.artefacts import atomic_write
 
 
@@ -15,7 +16,9 @@ class CSVLog:
 
     Each row is flushed at once, so the log survives a crash up to the last completed row.
     `resume_after=(COLUMN, VALUE)`: a run resuming from a snapshot taken at VALUE drops the rows
-    logged after it (COLUMN > VALUE), which the resumed run logs again.
+    logged after it (COLUMN > VALUE), which the resumed run logs again. With `tensorboard` installed
+    each row also goes to the folder's event files, at the step of the first column
+    (`worldmodels.core.tensorboard`).
     """
 
     def __init__(self, path: str | os.PathLike, columns: Sequence[str],
@@ -32,6 +35,8 @@ class CSVLog:
             elif resume_after is not None:
                 self._drop_after(*resume_after)
         new = not self.path.exists()
+        if resume_after is not None:  # the events after the snapshot go too
+            tensorboard.writer(self.path.parent, purge_step=int(_number(str(resume_after[1]))) + 1)
         self._file = open(self.path, "a", newline="")
         self._writer = csv.DictWriter(self._file, fieldnames=self.columns)
         if new:
@@ -50,6 +55,7 @@ class CSVLog:
     def write(self, row: Mapping) -> None:
         self._writer.writerow({key: row[key] for key in self.columns})
         self._file.flush()
+        tensorboard.log_row(self.path.parent, {key: row[key] for key in self.columns}, self.columns[0])
 
     def close(self) -> None:
         self._file.close()

@@ -1,4 +1,5 @@
-"""GIFs and image collages of frames, written atomically like every artefact."""
+"""GIFs and image collages of frames, written atomically like every artefact (and, with `tensorboard`
+installed, to the stage's event files: `worldmodels.core.tensorboard`)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from worldmodels.core import tensorboard
 from worldmodels.core.artefacts import atomic_write
 
 
@@ -30,6 +32,7 @@ def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float = 30.0, sc
     data = iio.imwrite("<bytes>", upscale(frames, scale), extension=".gif", duration=1000.0 / fps, loop=0)
     with atomic_write(path) as temporary:
         temporary.write_bytes(data)
+    tensorboard.log_media(path, frames)
     return path
 
 
@@ -41,6 +44,7 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:
     data = iio.imwrite("<bytes>", np.asarray(image, np.uint8), extension=".png")  # as write_gif
     with atomic_write(path) as temporary:
         temporary.write_bytes(data)
+    tensorboard.log_media(path, np.asarray(image, np.uint8))
     return path
 
 
