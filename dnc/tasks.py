@@ -4,12 +4,14 @@ Reads nothing; writes under `DATA_DIR/dnc/TASK/MODEL/`: `settings.json`, `snapsh
 resume from), `log.csv` (one row per logged iteration) and `TASK_MODEL.png` (loss curve and one
 example). `--generalise` trains both models (or resumes them) and writes
 `DATA_DIR/dnc/TASK/generalise.{csv,png}`: error against sequence length up to 4x the training
-length (thesis Figure A.6).
+length (thesis Figure A.6); with `--seeds S [S ...]` once per seed, in `DATA_DIR/dnc/TASK/seedS/`,
+and `DATA_DIR/dnc/TASK/generalise_seeds.{csv,png}`, the error over the seeds as a band.
 
     python -m dnc.tasks addition --model dnc               # quick preset (default)
     python -m dnc.tasks copy --model lstm --iterations 2000
     python -m dnc.tasks addition --generalise              # Figure A.6, about 30 min on 2 cores
     python -m dnc.tasks addition --generalise --preset thesis   # 256 hidden, 256x64, 50k iterations
+    python -m dnc.tasks addition --generalise --seeds 0 1 2     # Figure A.6 as a band over 3 seeds
 
 The tasks:
 
@@ -151,6 +153,8 @@ def parse_args(argv=None) -> tuple[Settings, argparse.Namespace]:
         p.add_argument(f"--{f.name}", type=f.type if callable(f.type) else eval(f.type), default=None,
                        help=f"{docs[f.name]} (quick: {f.default})")
     p.add_argument("--generalise", action="store_true", help="train LSTM and DNC, then plot error vs length (Fig. A.6)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None,
+                   help="with --generalise: one run per seed (DATA_DIR/dnc/TASK/seedS/) and their band over seeds")
     p.add_argument("--data_dir", default="data", help="root of all artefacts")
     p.add_argument("--gpu", action="store_true", help="use CUDA when available")
     p.add_argument("--cores", type=int, default=0, help="torch threads (0 = all cores)")
@@ -475,6 +479,53 @@ def generalise(s: Settings, root: Path, device, resume: bool = True, progress: b
     return root / "generalise.csv"
 
 
+def generalise_seeds(s: Settings, root: Path, seeds: list[int], device, resume: bool = True,
+                     progress: bool = True) -> Path:
+    """`generalise` once per seed, in `root/seedS/`, then the error against length over the seeds:
+    `root/generalise_seeds.csv` (`length`, per model its mean, standard deviation, minimum and maximum
+    over seeds, then every seed's error) and `root/generalise_seeds.png` (each seed a thin line, the
+    mean a thick one in a band of plus and minus one standard deviation)."""
+    runs = {}
+    for seed in seeds:
+        path = generalise(dataclasses.replace(s, seed=seed), root / f"seed{seed}", device, resume, progress)
+        with open(path, newline="") as f:
+            runs[seed] = list(csv.DictReader(f))
+    lengths = [int(row["length"]) for row in runs[seeds[0]]]
+    errors = {m: np.array([[float(row[f"{m}_error"]) for row in runs[seed]] for seed in seeds]) for m in MODELS}
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["length"] + [f"{m}_{what}" for m in MODELS for what in ("mean", "std", "min", "max")]
+               + [f"{m}_seed{seed}" for m in MODELS for seed in seeds])
+    for i, L in enumerate(lengths):
+        row = [L]
+        for m in MODELS:
+            e = errors[m][:, i]
+            row += [f"{e.mean():.6g}", f"{e.std(ddof=1) if len(seeds) > 1 else 0.0:.6g}", f"{e.min():.6g}",
+                    f"{e.max():.6g}"]
+        w.writerow(row + [f"{errors[m][k, i]:.6g}" for m in MODELS for k in range(len(seeds))])
+    _atomic_text(root / "generalise_seeds.csv", buf.getvalue())
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for index, (m, label) in enumerate((("lstm", "LSTM"), ("dnc", f"DNC ({s.memory_slots}x{s.memory_width} memory)"))):
+        mean = errors[m].mean(0)
+        spread = errors[m].std(0, ddof=1) if len(seeds) > 1 else np.zeros_like(mean)
+        for curve in errors[m]:
+            ax.plot(lengths, curve, color=f"C{index}", alpha=0.3, linewidth=0.8)
+        ax.plot(lengths, mean, color=f"C{index}", linewidth=2, label=f"{label}, mean of {len(seeds)} seeds")
+        ax.fill_between(lengths, mean - spread, mean + spread, color=f"C{index}", alpha=0.15)
+    ax.axvspan(s.min_length, s.max_length, color="0.9", label="training lengths")
+    unit = "|answer - sum|" if s.task == "addition" else "wrong bits per sequence"
+    ax.set(xlabel="sequence length", ylabel=f"error ({unit})",
+           title=f"{s.task}: {s.iterations} iterations, {s.hidden_size} hidden units ({s.preset}), seeds "
+                 f"{', '.join(map(str, seeds))}")
+    ax.set_yscale("symlog", linthresh=0.1)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save_fig(fig, root / "generalise_seeds.png")
+    plt.close(fig)
+    return root / "generalise_seeds.csv"
+
+
 # ---------------------------------------------------------------------------------------------
 # A fast check for the test suite
 # ---------------------------------------------------------------------------------------------
@@ -516,7 +567,13 @@ def main(argv=None) -> int:
         print("warning: --gpu given but CUDA is not available; running on the CPU", file=sys.stderr)
     root = Path(a.data_dir) / "dnc" / s.task
     try:
-        if a.generalise:
+        if a.seeds and not a.generalise:
+            print("error: --seeds is for --generalise (Figure A.6's band over seeds)", file=sys.stderr)
+            return 2
+        if a.generalise and a.seeds:
+            out = generalise_seeds(s, root, a.seeds, device, resume=not a.no_resume)
+            print(f"wrote {out} and {out.with_suffix('.png')}")
+        elif a.generalise:
             out = generalise(s, root, device, resume=not a.no_resume)
             print(f"wrote {out} and {out.with_suffix('.png')}")
         else:

@@ -108,6 +108,31 @@ def test_generalise_writes_csv_and_png_for_both_models(tmp_path):
     assert (root / "generalise.png").is_file()
 
 
+def test_generalise_over_seeds_writes_each_seed_and_their_band(tmp_path, capsys):
+    args = ["addition", "--generalise", "--seeds", "0", "1", "--iterations", "10", "--test_factor", "2",
+            "--test_batches", "1", "--data_dir", str(tmp_path)] + TINY
+    assert tasks.main(args) == 0
+    root = tmp_path / "dnc" / "addition"
+    per_seed = {seed: list(csv.DictReader(open(root / f"seed{seed}" / "generalise.csv"))) for seed in (0, 1)}
+    assert per_seed[0] != per_seed[1]  # other seeds, other models
+    rows = list(csv.DictReader(open(root / "generalise_seeds.csv")))
+    assert [int(r["length"]) for r in rows] == list(range(2, 7))
+    for i, row in enumerate(rows):
+        for m in tasks.MODELS:
+            errors = [float(per_seed[seed][i][f"{m}_error"]) for seed in (0, 1)]
+            assert float(row[f"{m}_mean"]) == pytest.approx(np.mean(errors), rel=1e-5)
+            assert float(row[f"{m}_std"]) == pytest.approx(np.std(errors, ddof=1), rel=1e-4, abs=1e-9)
+            assert float(row[f"{m}_min"]) <= float(row[f"{m}_mean"]) <= float(row[f"{m}_max"])
+            assert [float(row[f"{m}_seed{seed}"]) for seed in (0, 1)] == pytest.approx(errors, rel=1e-5)
+    assert (root / "generalise_seeds.png").is_file()
+    snapshots = {p: p.stat().st_mtime_ns for p in root.rglob("snapshot.npz")}
+    assert len(snapshots) == 4
+    assert tasks.main(args) == 0  # resumed: trained already, nothing trains again
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("snapshot.npz")} == snapshots
+    assert tasks.main(["addition", "--seeds", "0", "--data_dir", str(tmp_path)] + TINY) == 2
+    assert "--seeds is for --generalise" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("task", tasks.TASKS)
 def test_each_task_learns_with_the_dnc(tmp_path, task):
