@@ -204,6 +204,15 @@ def curves(report: dict, column_sets: dict[str, tuple[str, str, str]]) -> dict:
     return panels
 
 
+def _without_nan(obj):
+    """`obj` with NaN as None (JSON's null: one seed has no spread, a test needs two seeds a side)."""
+    if isinstance(obj, dict):
+        return {k: _without_nan(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_without_nan(v) for v in obj]
+    return None if isinstance(obj, float) and math.isnan(obj) else obj
+
+
 def write_report(folder: Path, report: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     plot_seed_means({t["tag"]: [s["mean"] for s in t["per_seed"]] for t in report["tags"]},
@@ -214,7 +223,7 @@ def write_report(folder: Path, report: dict) -> None:
                      folder / "controller.png", xlabel="generation")
     plot_seed_curves(curves(report, {"held-out NLL": ("model_log", "epoch", "val_nll")}), folder / "model.png",
                      xlabel="epoch")
-    slim = json.loads(json.dumps(report))
+    slim = _without_nan(json.loads(json.dumps(report)))
     for t in slim["tags"]:
         for s in t["per_seed"]:
             s.pop("controller_log"), s.pop("model_log")
