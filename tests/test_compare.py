@@ -105,5 +105,31 @@ def test_bad_requests_are_one_line_errors(tmp_path, tag_files):
         compare.main(["no/such-tag", "--data_dir", str(tmp_path)])
     with pytest.raises(UserError, match=r"results\.npz: not found; run the comparison without --no_run"):
         compare.main([tag_files[0], "--seeds", "7", "--no_run", "--data_dir", str(tmp_path)])
-    with pytest.raises(UserError, match="no test stage"):
-        compare.execute(compare.plan("ptc-quick/no-vision/model-dnc", [0], (), ["--data_dir", str(tmp_path)])[0])
+    with pytest.raises(UserError, match="no test stage and no evaluation a comparison reads"):
+        compare.execute(compare.plan("ptc-quick/mdn-lstm", [0], (), ["--data_dir", str(tmp_path)])[0])
+
+
+def test_the_dnc_vs_lstm_test_over_seeds_reads_the_twins_model_of_the_same_seed(tmp_path, capsys):
+    argv = ["smoke/no-vision/model-dnc", "--seeds", "0", "1", "--data_dir", str(tmp_path), "--cores", "1"]
+    report = compare.main(argv)
+    assert "--lstm_from smoke-no-vision-model-lstm-seed1" in capsys.readouterr().out
+    game = tmp_path / "PommeTeamCompetition"
+    for seed in (0, 1):
+        assert (game / f"smoke-no-vision-model-lstm-seed{seed}" / "model" / "model.npz").exists()  # the twin's
+        assert (game / f"smoke-no-vision-model-lstm-seed{seed}" / "random_rollouts").is_dir()  # shared by both
+        assert (game / f"smoke-no-vision-model-dnc-seed{seed}" / "model" / "model.npz").exists()
+    (evaluation,) = report["evaluations"]
+    assert report["tags"] == [] and evaluation["seeds"] == 2
+    for s in evaluation["per_seed"]:
+        test = game / f"smoke-no-vision-model-dnc-seed{s['seed']}" / "test"
+        saved = json.loads((test / "dnc_vs_lstm.json").read_text())
+        assert s["shares"] == saved["shares"] and saved["settings"]["seed"] == s["seed"]
+        assert saved["models"]["lstm"].endswith(f"smoke-no-vision-model-lstm-seed{s['seed']}/model/model.npz")
+    for part, row in evaluation["parts"].items():
+        shares = {k: [s["shares"][k][part] for s in evaluation["per_seed"]] for k in ("lstm", "dnc")}
+        assert row["lstm"]["estimate"] == pytest.approx(sum(shares["lstm"]) / 2)
+        assert row["dnc_minus_lstm"]["estimate"] == pytest.approx((sum(shares["dnc"]) - sum(shares["lstm"])) / 2)
+    folder = tmp_path / "reports" / "smoke-no-vision-model-dnc"
+    assert "dnc-vs-lstm test" in (folder / "report.md").read_text() and (folder / "model.png").exists()
+    compare.main(argv)
+    assert not STAGE_RAN.findall(capsys.readouterr().out)

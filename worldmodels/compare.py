@@ -13,6 +13,11 @@ skipped, an interrupted one resumes), each seed in a folder of its own, `DATA_DI
     controller.png    the controller's fitness and its real checks against generation, per seed
     model.png         the Model's held-out loss against epoch, per seed
 
+A tag whose pipeline ends in the dnc-vs-lstm test instead of a test stage (`ptc-quick/no-vision/model-dnc`,
+thesis Figure 5.4) gets per part the LSTM's, the DNC's and the random guess's shares of the right
+predictions over seeds, and the DNC's difference from the LSTM with its intervals; each seed's test
+reads the twin Model of the same seed (`OTHER-seedS`).
+
 The seeds are the replicates: every interval is over seed means, not episodes (`worldmodels.core.stats`).
 A tag that reads another experiment's stages (`rollouts_from`, `vision_from`, as `dtc-quick/mdn-dnc`
 reads `dtc-quick/mdn-lstm`'s) reads that experiment's folder for the same seed, `OTHER-seedS`, so
@@ -21,6 +26,7 @@ the MDN-DNC of seed 1 shares the MDN-LSTM of seed 1's rollouts and Vision, as in
 those stages instead (by default every stage runs with each seed); the report records the choice.
 
     python -m worldmodels.compare dtc-quick/mdn-lstm dtc-quick/mdn-dnc dtc-quick/mdn-lstm-fair --seeds 0 1 2
+    python -m worldmodels.compare ptc-quick/no-vision/model-dnc --seeds 0 1 2     # Figure 5.4 over seeds
     python -m worldmodels.compare smoke/DoomTakeCover --seeds 0 1 --data_dir /tmp/data --no_run
 """
 
@@ -28,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import json
 import math
 import os
@@ -36,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodels import run
+from worldmodels import dnc_vs_lstm, run
 from worldmodels.core import seeding, stats, tags
 from worldmodels.core.artefacts import Field, atomic_write, load_npz, write_json
 from worldmodels.core.cli import resolve
@@ -44,8 +51,10 @@ from worldmodels.core.errors import UserError, report_errors
 from worldmodels.core.layout import stage_dir
 from worldmodels.core.logs import read_log
 from worldmodels.core.plots import plot_seed_curves, plot_seed_means
+from worldmodels.core.settings import STAGES
 
 SHAREABLE = {"random_rollouts": "rollouts_from", "vision": "vision_from"}
+EVALUATIONS = ("dnc_vs_lstm",)  # the evaluations whose results a comparison reads, besides the test
 FROM_FLAGS = ("rollouts_from", "vision_from", "model_from")
 
 
@@ -57,6 +66,9 @@ class Run:
     seed: int
     flags: tuple[str, ...]
     skip: tuple[str, ...]  # the stages this seed takes from the first seed (--share)
+    seeds: tuple[int, ...] = ()  # the comparison's seeds, share and run-time flags (for the tags it reads)
+    share: tuple[str, ...] = ()
+    base: tuple[str, ...] = ()
 
     def settings(self, stage: str):
         return resolve(stage, ["--tag", self.tag, *self.flags])
@@ -83,21 +95,51 @@ def plan(tag: str, seeds: list[int], share: tuple[str, ...], flags: list[str]) -
                 key = SHAREABLE[stage]
                 extra += [f"--{key}", seed_folder(common.get(key) or own, seeds[0])]
             skip = share
-        runs.append(Run(tag, seed, (*flags, *extra), skip))
+        runs.append(Run(tag, seed, (*flags, *extra), skip, tuple(seeds), share, tuple(flags)))
     return runs
 
 
+def evaluation(tag: str) -> str | None:
+    """The evaluation that ends `tag`'s pipeline in place of the test, if any (one of `EVALUATIONS`)."""
+    steps = [name for name, *_ in tags.pipeline(tag)]
+    if "test" in steps:
+        return None
+    found = [name for name in steps if name not in STAGES]
+    if len(found) != 1 or found[0] not in EVALUATIONS:
+        raise UserError(f"{tags.path_of(tag)}: pipeline: no test stage and no evaluation a comparison reads "
+                        f"({', '.join(EVALUATIONS)})")
+    return found[0]
+
+
+def same_seed(one: Run, other: str) -> Run:
+    """The run of tag `other` at `one`'s seed, in the same comparison."""
+    return plan(other, list(one.seeds), one.share, list(one.base))[one.seeds.index(one.seed)]
+
+
 def execute(one: Run) -> None:
-    """Run `one`'s pipeline through the runner, but the stages it shares with the first seed."""
-    stages = [name for name, *_ in tags.pipeline(one.tag)]
-    if "test" not in stages:
-        raise UserError(f"{tags.path_of(one.tag)}: pipeline: no test stage; the comparison reads the test's results")
-    if not one.skip:
-        run.run(one.tag, list(one.flags))
-        return
-    for stage in stages:
-        if stage not in one.skip:
-            run.run_stage(one.tag, stage, list(one.flags))
+    """Run `one`'s pipeline through the runner's steps, but the stages it shares with the first seed; an
+    evaluation reads the other tags' runs of the same seed (the dnc-vs-lstm test the twin's Model)."""
+    evaluation(one.tag)  # a pipeline the comparison cannot read fails first
+    for name, *step_flags in tags.pipeline(one.tag):
+        if name in STAGES:
+            if name not in one.skip:
+                run.run_stage(one.tag, name, list(one.flags))
+            continue
+        module = importlib.import_module(f"worldmodels.{name}")
+        taken, _ = run.flags_taken(module.FLAGS, list(one.flags))
+        argv = ["--tag", one.tag, *step_flags, *taken]
+        for other, until in module.needs(argv):
+            twin = same_seed(one, other)
+            stages = [n for n, *_ in tags.pipeline(other) if n in STAGES]
+            for stage in stages[:stages.index(until) + 1]:
+                if stage not in twin.skip:
+                    run.run_stage(other, stage, list(twin.flags), label=f"{stage} of {other}")
+            argv += [f"--{dnc_vs_lstm.own_kind(other)}_from", seed_folder(tags.folder_name(other), one.seed)]
+        if module.is_complete(argv):
+            print(f"[{name}] complete for these settings and inputs; skipped")
+        else:
+            print(f"[{name}] python -m worldmodels.{name} {' '.join(argv)}")
+            module.main(argv)
 
 
 # ------------------------------------------------------------------------------------------ results
@@ -126,6 +168,37 @@ def seed_results(one: Run, report_dir: Path) -> dict:
         "gifs": [os.path.relpath(p, report_dir) for p in gifs],
         "folder": str(test.parent),
     }
+
+
+def evaluation_results(one: Run) -> dict:
+    """The dnc-vs-lstm test's shares of one seed (`dnc_vs_lstm.json`) and its Model's curve."""
+    taken, _ = run.flags_taken(dnc_vs_lstm.FLAGS, list(one.flags))
+    path = dnc_vs_lstm.results_path(dnc_vs_lstm.resolve_settings(["--tag", one.tag, *taken]))
+    if not path.exists():
+        raise UserError(f"{path}: not found; run the comparison without --no_run")
+    saved = json.loads(path.read_text())
+    model = stage_dir(one.settings("model"), "model")
+    return {"seed": one.seed, "games": saved["games"], "transitions": saved["transitions"], "shares": saved["shares"],
+            "model_log": read_log(model / "log.csv") if (model / "log.csv").exists() else [],
+            "controller_log": [], "gifs": [], "folder": str(path.parent.parent)}
+
+
+def summarize_evaluation(name: str, seeds: list[dict], index: int) -> dict:
+    """The dnc-vs-lstm test over seeds: per part each Model's share with its bootstrap interval, and
+    the DNC's difference from the LSTM with its bootstrap and Welch intervals."""
+    parts = {}
+    for p, part in enumerate(seeds[0]["shares"]["lstm"]):
+        row = {}
+        for kind in ("lstm", "dnc", "random"):
+            values = [s["shares"][kind][part] for s in seeds]
+            interval = stats.mean_interval(values, seeding.generator(0, seeding.REPORT_BOOTSTRAP, index, p, len(row)))
+            row[kind] = interval._asdict()
+        dnc, lstm = ([s["shares"][kind][part] for s in seeds] for kind in ("dnc", "lstm"))
+        boot = stats.difference_interval(dnc, lstm, seeding.generator(0, seeding.REPORT_BOOTSTRAP, index, p, 9))
+        test = stats.welch(dnc, lstm)
+        row["dnc_minus_lstm"] = boot._asdict() | {"welch_low": test.low, "welch_high": test.high, "welch_p": test.p}
+        parts[part] = row
+    return {"tag": name, "evaluation": "dnc_vs_lstm", "seeds": len(seeds), "parts": parts}
 
 
 def summarize(name: str, seeds: list[dict], index: int) -> dict:
@@ -162,21 +235,40 @@ def markdown(report: dict) -> str:
              f"Seeds {', '.join(map(str, report['seeds']))}; "
              + (f"every seed shares the first seed's {', '.join(report['share'])}." if report["share"]
                 else "every stage runs with each seed (a tag that reads another tag's stages reads that tag's "
-                     "run of the same seed)."), "",
-             "## Per tag", "",
-             "| tag | seeds | mean over seeds [95% bootstrap] | std of seed means | pooled mean | pooled median "
-             "| random agent |", "|---|---|---|---|---|---|---|"]
+                     "run of the same seed)."), ""]
+    if report["tags"]:
+        lines += ["## Per tag", "",
+                  "| tag | seeds | mean over seeds [95% bootstrap] | std of seed means | pooled mean | pooled median "
+                  "| random agent |", "|---|---|---|---|---|---|---|"]
     for t in report["tags"]:
         lines.append(f"| `{t['tag']}` | {t['seeds']} | **{fmt(t['mean'])}** [{fmt(t['low'])}, {fmt(t['high'])}] "
                      f"| {fmt(t['seed_std'])} | {fmt(t['pooled_mean'])} | {fmt(t['pooled_median'])} "
                      f"| {fmt(t['random_mean'])} |")
-    lines += ["", "## Per seed", "", "| tag | seed | episodes | mean ± std | random agent | GIFs |",
-              "|---|---|---|---|---|---|"]
+    if report["tags"]:
+        lines += ["", "## Per seed", "", "| tag | seed | episodes | mean ± std | random agent | GIFs |",
+                  "|---|---|---|---|---|---|"]
     for t in report["tags"]:
         for s in t["per_seed"]:
             gifs = " ".join(f"[{Path(g).stem}]({g})" for g in s["gifs"]) or "-"
             lines.append(f"| `{t['tag']}` | {s['seed']} | {s['episodes']} | {fmt(s['mean'])} ± {fmt(s['std'])} "
                          f"| {fmt(s['random_mean'])} ± {fmt(s['random_std'])} | {gifs} |")
+    for e in report["evaluations"]:
+        lines += ["", f"## The dnc-vs-lstm test of `{e['tag']}` (Figure 5.4)", "",
+                  "Shares of the predicted states with the part right, the mean over seeds [95% bootstrap].", "",
+                  "| part | LSTM | DNC | random guess | DNC - LSTM [95% bootstrap] | Welch's interval | p |",
+                  "|---|---|---|---|---|---|---|"]
+        for part, row in e["parts"].items():
+            d = row["dnc_minus_lstm"]
+            cells = [f"{100 * row[k]['estimate']:.1f}% [{100 * row[k]['low']:.1f}, {100 * row[k]['high']:.1f}]"
+                     for k in ("lstm", "dnc", "random")]
+            lines.append(f"| {part} | {' | '.join(cells)} | {100 * d['estimate']:+.1f} [{100 * d['low']:+.1f}, "
+                         f"{100 * d['high']:+.1f}] | [{fmt(100 * d['welch_low'])}, {fmt(100 * d['welch_high'])}] "
+                         f"| {fmt(d['welch_p'], 3)} |")
+        lines += ["", "| seed | games | transitions | " + " | ".join(f"{p} LSTM / DNC" for p in e["parts"]) + " |",
+                  "|---|---|---|" + "---|" * len(e["parts"])]
+        for s in e["per_seed"]:
+            lines.append(f"| {s['seed']} | {s['games']} | {s['transitions']} | " + " | ".join(
+                f"{100 * s['shares']['lstm'][p]:.1f} / {100 * s['shares']['dnc'][p]:.1f}" for p in e["parts"]) + " |")
     if report["comparisons"]:
         lines += ["", "## Against the first tag", "",
                   "| tag | against | difference [95% bootstrap] | Welch's t interval | t | dof | p |",
@@ -185,23 +277,38 @@ def markdown(report: dict) -> str:
             lines.append(f"| `{c['tag']}` | `{c['against']}` | **{fmt(c['difference'])}** [{fmt(c['low'])}, "
                          f"{fmt(c['high'])}] | [{fmt(c['welch_low'])}, {fmt(c['welch_high'])}] | "
                          f"{fmt(c['welch_t'], 2)} | {fmt(c['welch_dof'], 1)} | {fmt(c['welch_p'], 3)} |")
-        if min(t["seeds"] for t in report["tags"]) <= 3:
+    if report["comparisons"] or report["evaluations"]:
+        if min(t["seeds"] for t in [*report["tags"], *report["evaluations"]]) <= 3:
             lines += ["", "With three seeds or fewer a bootstrap over seeds can only draw a handful of distinct "
                       "means: its interval is coarse and too narrow. Welch's interval and p-value are the "
                       "more honest reading, and with so few seeds only a large difference shows."]
-    lines += ["", "## Curves", "", "![test means](test_means.png)", "", "![controller](controller.png)", "",
-              "![model](model.png)", ""]
+    lines += ["", "## Curves", ""]
+    if report["tags"]:
+        lines += ["![test means](test_means.png)", "", "![controller](controller.png)", ""]
+    lines += ["![model](model.png)", ""]
     return "\n".join(lines)
 
 
-def curves(report: dict, column_sets: dict[str, tuple[str, str, str]]) -> dict:
-    """`{panel: {tag: [(xs, ys) per seed]}}` from each seed's log (`column_sets`: panel -> (log, x, y))."""
+def curves(groups: list[dict], column_sets: dict[str, tuple]) -> dict:
+    """`{panel: {tag: [(xs, ys) per seed]}}` from each seed's log (`column_sets`: panel -> (log, x, y, ...):
+    the first of the y columns the log has)."""
     panels = {}
-    for panel, (log, x, y) in column_sets.items():
-        panels[panel] = {t["tag"]: [([float(r[x]) for r in s[log] if r.get(y) not in (None, "")],
-                                     [float(r[y]) for r in s[log] if r.get(y) not in (None, "")])
-                                    for s in t["per_seed"]] for t in report["tags"]}
+    for panel, (log, x, *ys) in column_sets.items():
+        panels[panel] = {}
+        for t in groups:
+            panels[panel][t["tag"]] = []
+            for s in t["per_seed"]:
+                y = next((c for c in ys if s[log] and c in s[log][0]), ys[0])
+                rows = [r for r in s[log] if _finite(r.get(y))]
+                panels[panel][t["tag"]].append(([float(r[x]) for r in rows], [float(r[y]) for r in rows]))
     return panels
+
+
+def _finite(text) -> bool:
+    try:
+        return math.isfinite(float(text))
+    except (TypeError, ValueError):
+        return False
 
 
 def _without_nan(obj):
@@ -215,16 +322,20 @@ def _without_nan(obj):
 
 def write_report(folder: Path, report: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    plot_seed_means({t["tag"]: [s["mean"] for s in t["per_seed"]] for t in report["tags"]},
-                    {t["tag"]: (t["mean"], t["low"], t["high"]) for t in report["tags"]}, folder / "test_means.png",
-                    title="test: each seed's mean, and the mean over seeds [95%]", ylabel="cumulative reward")
-    plot_seed_curves(curves(report, {"fitness (mean of the population)": ("controller_log", "generation", "mean"),
-                                     "real checks of the mean": ("controller_log", "generation", "eval_mean")}),
-                     folder / "controller.png", xlabel="generation")
-    plot_seed_curves(curves(report, {"held-out NLL": ("model_log", "epoch", "val_nll")}), folder / "model.png",
+    if report["tags"]:
+        plot_seed_means({t["tag"]: [s["mean"] for s in t["per_seed"]] for t in report["tags"]},
+                        {t["tag"]: (t["mean"], t["low"], t["high"]) for t in report["tags"]},
+                        folder / "test_means.png", title="test: each seed's mean, and the mean over seeds [95%]",
+                        ylabel="cumulative reward")
+        plot_seed_curves(curves(report["tags"], {
+            "fitness (mean of the population)": ("controller_log", "generation", "mean"),
+            "real checks of the mean": ("controller_log", "generation", "eval_mean")}),
+            folder / "controller.png", xlabel="generation")
+    plot_seed_curves(curves([*report["tags"], *report["evaluations"]],
+                            {"held-out loss": ("model_log", "epoch", "val_nll", "val_mse")}), folder / "model.png",
                      xlabel="epoch")
     slim = _without_nan(json.loads(json.dumps(report)))
-    for t in slim["tags"]:
+    for t in [*slim["tags"], *slim["evaluations"]]:
         for s in t["per_seed"]:
             s.pop("controller_log"), s.pop("model_log")
     write_json(folder / "report.json", slim)
@@ -275,10 +386,14 @@ def main(argv: list[str] | None = None) -> dict:
     # 2. The results over seeds, and the comparisons with the first tag.
     command = "python -m worldmodels.compare " + " ".join(sys.argv[1:] if argv is None else argv)
     report = {"name": name, "command": command,
-              "seeds": args.seeds, "share": list(share), "tags": [], "comparisons": []}
+              "seeds": args.seeds, "share": list(share), "tags": [], "evaluations": [], "comparisons": []}
     for index, (tag, runs) in enumerate(plans.items()):
-        per_seed = [seed_results(one, folder) for one in runs]
-        report["tags"].append(summarize(tag, per_seed, index) | {"per_seed": per_seed})
+        if evaluation(tag) is None:
+            per_seed = [seed_results(one, folder) for one in runs]
+            report["tags"].append(summarize(tag, per_seed, index) | {"per_seed": per_seed})
+        else:
+            per_seed = [evaluation_results(one) for one in runs]
+            report["evaluations"].append(summarize_evaluation(tag, per_seed, index) | {"per_seed": per_seed})
     for index, other in enumerate(report["tags"][1:], 1):
         report["comparisons"].append(compare(report["tags"][0], other, index))
     # 3. The report.
