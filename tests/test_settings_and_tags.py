@@ -7,10 +7,12 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 from tests.conftest import ROOT
 from worldmodels.core import tags
 from worldmodels.core.cli import resolve
+from worldmodels.core.devices import torch_device
 from worldmodels.core.errors import USER_ERRORS, UserError
 from worldmodels.core.settings import SETTINGS, RolloutSettings, identity
 
@@ -293,3 +295,10 @@ def test_a_closed_output_pipe_ends_the_listing_quietly():
     listing.stdout.close()
     assert "Traceback" not in listing.stderr.read().decode()
     assert listing.wait() in (1, -13)  # quiet exit 1, or SIGPIPE on a line already buffered
+
+
+def test_gpu_without_cuda_is_one_line_on_stderr(capsys, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert torch_device(True).type == "cpu" and torch_device(False).type == "cpu"
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err == "warning: --gpu given but CUDA is not available; using the CPU\n"

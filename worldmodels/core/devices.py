@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import contextlib
+import sys
 
 import torch
 
 
 def torch_device(gpu: bool) -> torch.device:
+    """CUDA with `gpu` when torch sees a CUDA device; else the CPU, saying so on stderr in one line when
+    `gpu` asked for CUDA."""
     if gpu and torch.cuda.is_available():
         return torch.device("cuda")
     if gpu:
-        print("warning: --gpu given but CUDA is not available; using the CPU")
+        print("warning: --gpu given but CUDA is not available; using the CPU", file=sys.stderr)
     return torch.device("cpu")
 
 
