@@ -101,6 +101,8 @@ def test_bad_requests_are_one_line_errors(tmp_path, tag_files):
         compare.main(["smoke/DoomTakeCover", "--share", "model"])
     with pytest.raises(SystemExit):
         compare.main(["smoke/DoomTakeCover", "--seeds", "1", "1"])
+    with pytest.raises(UserError, match="--name: '../up' is not a plain folder name"):
+        compare.main(["smoke/DoomTakeCover", "--name", "../up", "--data_dir", str(tmp_path)])
     with pytest.raises(UserError, match="unknown|no tag|not found"):
         compare.main(["no/such-tag", "--data_dir", str(tmp_path)])
     with pytest.raises(UserError, match=r"results\.npz: not found; run the comparison without --no_run"):

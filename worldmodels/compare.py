@@ -51,7 +51,7 @@ from worldmodels.core.errors import UserError, report_errors
 from worldmodels.core.layout import stage_dir
 from worldmodels.core.logs import read_log
 from worldmodels.core.plots import plot_seed_curves, plot_seed_means
-from worldmodels.core.settings import STAGES
+from worldmodels.core.settings import STAGES, check_name
 
 SHAREABLE = {"random_rollouts": "rollouts_from", "vision": "vision_from"}
 EVALUATIONS = ("dnc_vs_lstm",)  # the evaluations whose results a comparison reads, besides the test
@@ -374,7 +374,7 @@ def main(argv: list[str] | None = None) -> dict:
              *(["--gpu"] if args.gpu else [])]
     for tag in args.tags:
         tags.pipeline(tag)  # an unknown tag fails before any work
-    name = args.name or "_vs_".join(tags.folder_name(t) for t in args.tags)
+    name = check_name(args.name, "--name") if args.name else "_vs_".join(tags.folder_name(t) for t in args.tags)
     folder = Path(args.data_dir) / "reports" / name
     # 1. Every tag at every seed, complete steps skipped.
     plans = {tag: plan(tag, args.seeds, share, flags) for tag in args.tags}
