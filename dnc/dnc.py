@@ -176,7 +176,7 @@ class DNC(nn.Module):
     @fused.setter
     def fused(self, value: bool) -> None:
         self._fused = bool(value)
-        self._stepper = fast.Stepper(self) if self._fused else None
+        self._stepper = fast.Stepper() if self._fused else None
 
     def step(self, x: torch.Tensor, state: DNCState | None = None,
              in_place: bool = False) -> tuple[torch.Tensor, DNCState]:
@@ -187,7 +187,7 @@ class DNC(nn.Module):
         if self._stepper is None:
             features, state = self.reference_step(x, state)
         else:
-            features, state = self._stepper.step(x, state, in_place)
+            features, state = self._stepper.step(self, x, state, in_place)
         return self.output(features), state
 
     def forward(self, x: torch.Tensor, state: DNCState | None = None,
@@ -213,7 +213,7 @@ class DNC(nn.Module):
                 features.append(f)
             features = torch.stack(features, 0)
         else:
-            features, state = self._stepper.sequence(x, state, in_place)
+            features, state = self._stepper.sequence(self, x, state, in_place)
         # 14. one output product for the whole sequence (it is outside the recurrence)
         return self.output(features), state
 

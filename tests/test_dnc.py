@@ -464,10 +464,11 @@ def test_keys_strengths_and_gates_receive_gradient(kw, monkeypatch):
     owner = model._stepper if model.fused else model  # the layer that splits the interface
     original = owner.split_interface
 
-    def spy(xi):
+    def spy(*args):
+        xi = args[-1]
         xi.retain_grad()
         captured.append(xi)
-        return original(xi)
+        return original(*args)
 
     monkeypatch.setattr(owner, "split_interface", spy)
     y, _ = model(inputs(5, 2))
@@ -886,3 +887,27 @@ def test_a_non_finite_interface_gives_the_reference_result_on_the_fast_path(clip
             assert torch.equal(torch.isnan(a), torch.isnan(b))
             finite = torch.isfinite(b)
             torch.testing.assert_close(a[finite], b[finite], rtol=0, atol=1e-12)
+
+
+def test_a_copy_or_a_replica_of_the_module_steps_with_its_own_parameters():
+    """The fast layer's stepper reads the module it is called for: a deep copy, and a shallow replica
+    sharing the stepper (as `nn.DataParallel`'s replicas share attributes), step with their own weights."""
+    import copy
+
+    model, x = make(), inputs(3, 2)
+    twin = copy.deepcopy(model)
+    with torch.no_grad():
+        twin.interface.bias.add_(0.5)
+        twin.controller.weight_ih.mul_(2.0)
+    replica = copy.copy(model)
+    replica._modules = dict(model._modules)  # as nn.DataParallel's replicas: their own dict of layers
+    replica.interface, replica.controller = twin.interface, twin.controller  # its own layers, the same stepper
+    assert replica._stepper is model._stepper
+    with torch.no_grad():
+        y, y_twin, y_replica = model(x)[0], twin(x)[0], replica(x)[0]
+        reference = make(fused=False)
+        reference.load_state_dict(twin.state_dict())
+        y_reference = reference(x)[0]
+    assert not torch.allclose(y, y_twin)
+    torch.testing.assert_close(y_twin, y_reference, rtol=0, atol=1e-12)
+    torch.testing.assert_close(y_replica, y_reference, rtol=0, atol=1e-12)

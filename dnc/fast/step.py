@@ -1,6 +1,6 @@
 """The fast step: `DNC.reference_step`'s equations in the same order, by the fast layer's Functions.
 
-`Stepper(module)` is what a `DNC` built with `fused=True` steps with. Each line of `Stepper.step`
+`Stepper()` is what a `DNC` built with `fused=True` steps with. Each line of `Stepper.step`
 stands for a line of the reference step (the equation numbers match); where several equations
 are one Function here, the comment names them all:
 
@@ -40,26 +40,28 @@ from .threads import use_kernels
 
 
 class Stepper:
-    """The fast layer's steps for one `DNC` (which it reads its weights and sizes from).
+    """The fast layer's steps for a `DNC`, passed in each call (its weights and sizes): the stepper
+    holds only a cache of the joined controller weights, so a copy or a replica of the module steps
+    with its own parameters.
 
-    `step(x [B, X], state, in_place)` and `sequence(x [T, B, X], state, in_place)` return the
-    controller's and the reads' features `[h_t ; flatten(r_t)]` (`[B, H + R W]`, or `[T, B, H + R W]`)
-    and the new state, as `DNC.reference_step` does; the module applies the output layer (eq. 14).
+    `step(module, x [B, X], state, in_place)` and `sequence(module, x [T, B, X], state, in_place)`
+    return the controller's and the reads' features `[h_t ; flatten(r_t)]` (`[B, H + R W]`, or
+    `[T, B, H + R W]`) and the new state, as `DNC.reference_step` does; the module applies the output
+    layer (eq. 14).
     """
 
-    def __init__(self, module):
-        self.module = module
+    def __init__(self):
         self._controller_cache = None
 
     # -- the controller's weights -------------------------------------------------------------
-    def controller_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def controller_weights(self, module) -> tuple[torch.Tensor, torch.Tensor]:
         """The controller's `[W_ih, W_hh]` `[4H, X + R W + H]` and `b_ih + b_hh` `[4H, 1]`: one product
         per step on `[x_t ; flatten(r_{t-1}) ; h_{t-1}]` instead of two and a sum (built once per
         sequence, so their gradients are split once per sequence, not once per step).
 
         The step takes the product transposed, `W [x ; r ; h]^T` `[4H, B]`: MKL shares a product with
         `4H` rows between its threads, where one with `B` rows (a few dozen) it hardly does."""
-        cell = self.module.controller
+        cell = module.controller
         params = (cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
         if torch.is_grad_enabled():
             return joined_weights(*params)
@@ -69,31 +71,29 @@ class Stepper:
             self._controller_cache = key, joined_weights(*params)
         return self._controller_cache[1]
 
-    def split_interface(self, xi: torch.Tensor) -> dict[str, torch.Tensor]:
+    def split_interface(self, module, xi: torch.Tensor) -> dict[str, torch.Tensor]:
         """`DNC.split_interface`'s values by `SquashedInterface` (or its kernel, without autograd)."""
-        m = self.module
-        args = (xi, m.read_heads, m.memory_width, m.clip)
+        args = (xi, module.read_heads, module.memory_width, module.clip)
         parts = SquashedInterface.apply(*args) if torch.is_grad_enabled() else squashed_parts(*args)
         return dict(zip(INTERFACE_PARTS, parts, strict=True))
 
     # -- one step -------------------------------------------------------------------------------
-    def step(self, x: torch.Tensor, s, in_place: bool = False, tape: MemoryTape | None = None, t: int = 0,
+    def step(self, m, x: torch.Tensor, s, in_place: bool = False, tape: MemoryTape | None = None, t: int = 0,
              controller: tuple[torch.Tensor, torch.Tensor] | None = None):
         """Equations 1-13 for one step, as `DNC.reference_step`. With a `tape`, the new memory is
         recorded as step `t` before anything saves it; `controller`: `controller_weights()`, if
-        already built."""
-        m = self.module
+        already built; `m` is the module."""
         B = x.shape[0]
         # 1. controller, fed the previous read vectors (nn.LSTMCell's two products as one)
-        weight, bias = self.controller_weights() if controller is None else controller
+        weight, bias = self.controller_weights(m) if controller is None else controller
         inputs = torch.cat([x, s.r.reshape(B, -1), s.h], dim=-1)
         gates = torch.addmm(bias, weight, inputs.t()).t()  # [4H, B]: see controller_weights
         h, c = lstm_gates(gates, s.c)
         # 2. interface
         xi = m.interface(h)
         if use_kernels(xi) and not bool(torch.isfinite(xi).all()):
-            return self._reference(x, s, tape, t)
-        io = self.split_interface(xi)
+            return self._reference(m, x, s, tape, t)
+        io = self.split_interface(m, xi)
         pi_b, pi_c, pi_f = io["read_modes"].unbind(-1)  # (B, R) each
         # 4-6. retention, usage and allocation, the allocation scaled by its gate g^w g^a (7)
         u, alloc = FA.usage_allocation(s.usage, s.write_weights, s.read_weights, io["free_gates"],
@@ -128,32 +128,32 @@ class Stepper:
         # 14. the output layer's input [h_t ; flatten(r_t)]
         return torch.cat([h, r.reshape(B, -1)], dim=-1), type(s)(h, c, r, memory, u, prec, ww, wr, link, link_index)
 
-    def _reference(self, x, s, tape, t):
+    def _reference(self, m, x, s, tape, t):
         """A step with a non-finite interface, by the reference (see the module's docstring)."""
-        features, state = self.module.reference_step(x, s)
+        features, state = m.reference_step(x, s)
         if tape is not None:  # the tape replays this step's write like any other
-            io = self.module.split_interface(self.module.interface(state.h))
+            io = m.split_interface(m.interface(state.h))
             tape.record(t, state.memory, state.write_weights, io["erase"], io["write_vector"])
         return features, state
 
     # -- a sequence -----------------------------------------------------------------------------
-    def sequence(self, x: torch.Tensor, state, in_place: bool = False):
+    def sequence(self, m, x: torch.Tensor, state, in_place: bool = False):
         """`step` over `x [T, B, X]`: `([T, B, H + R W] features, state after the last step)`, the
         controller's weights joined once and, with `memory_checkpoint=S` under autograd, the memories
         kept every `S` steps only."""
         tape = None
-        every = self.module.memory_checkpoint
+        every = m.memory_checkpoint
         if every > 1 and torch.is_grad_enabled() and not in_place:
             if outer_hooks_active():
                 warnings.warn("DNC: memory_checkpoint is off inside other saved-tensor hooks (such as "
                               "torch.utils.checkpoint or save_on_cpu); every memory is kept", stacklevel=3)
             else:
                 tape = MemoryTape(every, FA.erase_and_write, state.memory)
-        controller = self.controller_weights()
+        controller = self.controller_weights(m)
         features = []
         with tape.hooks() if tape is not None else nullcontext():
             for t, x_t in enumerate(x.unbind(0), 1):
-                f, state = self.step(x_t, state, in_place, tape, t, controller)
+                f, state = self.step(m, x_t, state, in_place, tape, t, controller)
                 features.append(f)
         return torch.stack(features, 0), state
 
