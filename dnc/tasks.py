@@ -448,6 +448,16 @@ def evaluate_lengths(s: Settings, model, lengths, device) -> list[float]:
     return errors
 
 
+def _error_axes(ax, s: Settings, title_end: str = "", legend_size=None) -> None:
+    """The generalisation plots' axes: error against length, the training lengths shaded."""
+    ax.axvspan(s.min_length, s.max_length, color="0.9", label="training lengths")
+    unit = "|answer - sum|" if s.task == "addition" else "wrong bits per sequence"
+    ax.set(xlabel="sequence length", ylabel=f"error ({unit})",
+           title=f"{s.task}: {s.iterations} iterations, {s.hidden_size} hidden units ({s.preset}){title_end}")
+    ax.set_yscale("symlog", linthresh=0.1)
+    ax.legend(fontsize=legend_size)
+
+
 def generalise(s: Settings, root: Path, device, resume: bool = True, progress: bool = True) -> Path:
     """Train LSTM and DNC on lengths min..max, test up to `test_factor` x max (thesis Fig. A.6)."""
     lengths = list(range(s.min_length, s.test_factor * s.max_length + 1))
@@ -467,12 +477,7 @@ def generalise(s: Settings, root: Path, device, resume: bool = True, progress: b
     fig, ax = plt.subplots(figsize=(7, 4))
     for m, label in (("lstm", "LSTM"), ("dnc", f"DNC ({s.memory_slots}x{s.memory_width} memory)")):
         ax.plot(lengths, curves[m], marker=".", label=label)
-    ax.axvspan(s.min_length, s.max_length, color="0.9", label="training lengths")
-    unit = "|answer - sum|" if s.task == "addition" else "wrong bits per sequence"
-    ax.set(xlabel="sequence length", ylabel=f"error ({unit})",
-           title=f"{s.task}: {s.iterations} iterations, {s.hidden_size} hidden units ({s.preset})")
-    ax.set_yscale("symlog", linthresh=0.1)
-    ax.legend()
+    _error_axes(ax, s)
     fig.tight_layout()
     _save_fig(fig, root / "generalise.png")
     plt.close(fig)
@@ -513,13 +518,7 @@ def generalise_seeds(s: Settings, root: Path, seeds: list[int], device, resume: 
             ax.plot(lengths, curve, color=f"C{index}", alpha=0.3, linewidth=0.8)
         ax.plot(lengths, mean, color=f"C{index}", linewidth=2, label=f"{label}, mean of {len(seeds)} seeds")
         ax.fill_between(lengths, mean - spread, mean + spread, color=f"C{index}", alpha=0.15)
-    ax.axvspan(s.min_length, s.max_length, color="0.9", label="training lengths")
-    unit = "|answer - sum|" if s.task == "addition" else "wrong bits per sequence"
-    ax.set(xlabel="sequence length", ylabel=f"error ({unit})",
-           title=f"{s.task}: {s.iterations} iterations, {s.hidden_size} hidden units ({s.preset}), seeds "
-                 f"{', '.join(map(str, seeds))}")
-    ax.set_yscale("symlog", linthresh=0.1)
-    ax.legend(fontsize=8)
+    _error_axes(ax, s, f", seeds {', '.join(map(str, seeds))}", legend_size=8)
     fig.tight_layout()
     _save_fig(fig, root / "generalise_seeds.png")
     plt.close(fig)

@@ -144,6 +144,11 @@ def execute(one: Run) -> None:
 
 # ------------------------------------------------------------------------------------------ results
 
+def log_rows(folder: Path) -> list[dict]:
+    """The rows of a stage folder's log.csv (none if it has no log)."""
+    return read_log(folder / "log.csv") if (folder / "log.csv").exists() else []
+
+
 def seed_results(one: Run, report_dir: Path) -> dict:
     """The test's results of one seed, its curves and its GIFs (paths relative to `report_dir`)."""
     test = stage_dir(one.settings("test"), "test")
@@ -163,8 +168,7 @@ def seed_results(one: Run, report_dir: Path) -> dict:
         "mean": float(rewards["results"].mean()), "std": float(rewards["results"].std()),
         "random_mean": float(rewards["random_agent"].mean()), "random_std": float(rewards["random_agent"].std()),
         "rewards": rewards["results"].tolist(),
-        "controller_log": read_log(controller / "log.csv") if (controller / "log.csv").exists() else [],
-        "model_log": read_log(model / "log.csv") if (model / "log.csv").exists() else [],
+        "controller_log": log_rows(controller), "model_log": log_rows(model),
         "gifs": [os.path.relpath(p, report_dir) for p in gifs],
         "folder": str(test.parent),
     }
@@ -179,7 +183,7 @@ def evaluation_results(one: Run) -> dict:
     saved = json.loads(path.read_text())
     model = stage_dir(one.settings("model"), "model")
     return {"seed": one.seed, "games": saved["games"], "transitions": saved["transitions"], "shares": saved["shares"],
-            "model_log": read_log(model / "log.csv") if (model / "log.csv").exists() else [],
+            "model_log": log_rows(model),
             "controller_log": [], "gifs": [], "folder": str(path.parent.parent)}
 
 

@@ -36,7 +36,7 @@ class CSVLog:
                 self._drop_after(*resume_after)
         new = not self.path.exists()
         if resume_after is not None:  # the events after the snapshot go too
-            tensorboard.writer(self.path.parent, purge_step=int(_number(str(resume_after[1]))) + 1)
+            tensorboard.writer(self.path.parent, purge_step=int(resume_after[1]) + 1)
         self._file = open(self.path, "a", newline="")
         self._writer = csv.DictWriter(self._file, fieldnames=self.columns)
         if new:

@@ -24,14 +24,19 @@ def save_figure(figure, path: str | os.PathLike) -> Path:
     return path
 
 
-def plot_log(log: str | os.PathLike, x: str, ys: list[str], path: str | os.PathLike, title: str = "",
-             logy: bool = False) -> Path:
-    """Plot columns `ys` of a log.csv against column `x`, one panel per column."""
+def _pyplot():
     import matplotlib  # lazy: matplotlib loads only when a plot is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # lazy: after choosing the Agg backend
 
+    return plt
+
+
+def plot_log(log: str | os.PathLike, x: str, ys: list[str], path: str | os.PathLike, title: str = "",
+             logy: bool = False) -> Path:
+    """Plot columns `ys` of a log.csv against column `x`, one panel per column."""
+    plt = _pyplot()
     rows = read_log(log)
     figure, axes = plt.subplots(1, len(ys), figsize=(4.5 * len(ys), 3.2), squeeze=False)
     for axis, y in zip(axes[0], ys, strict=True):
@@ -52,11 +57,7 @@ def plot_bars(categories: list[str], series: dict[str, list[float | None]], path
               title: str = "", ylabel: str = "") -> Path:
     """A grouped bar chart of shares in [0, 1]: a group per category, a bar per series (in the legend);
     a value None draws no bar."""
-    import matplotlib  # lazy: matplotlib loads only when a plot is drawn
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # lazy: after choosing the Agg backend
-
+    plt = _pyplot()
     width = 0.8 / len(series)
     figure, axis = plt.subplots(figsize=(5 + 0.25 * len(categories) * len(series), 4))
     for i, (label, values) in enumerate(series.items()):
@@ -71,15 +72,6 @@ def plot_bars(categories: list[str], series: dict[str, list[float | None]], path
     if title:
         axis.set_title(title, fontsize=10)
     return save_figure(figure, path)
-
-
-def _pyplot():
-    import matplotlib  # lazy: matplotlib loads only when a plot is drawn
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # lazy: after choosing the Agg backend
-
-    return plt
 
 
 def plot_seed_curves(panels: dict[str, dict[str, list[tuple[list[float], list[float]]]]], path: str | os.PathLike,

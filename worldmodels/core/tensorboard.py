@@ -19,6 +19,7 @@ those rows.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import math
 import os
@@ -37,8 +38,13 @@ _WRITERS: dict[Path, object] = {}
 
 def enabled() -> bool:
     """Whether event files are written: `tensorboard` importable and not switched off."""
-    return (os.environ.get("WORLDMODELS_TENSORBOARD", "1") != "0"
-            and importlib.util.find_spec("tensorboard") is not None)
+    return os.environ.get("WORLDMODELS_TENSORBOARD", "1") != "0" and _installed()
+
+
+@functools.cache
+def _installed() -> bool:
+    """Whether `tensorboard` is importable (looked for once: every log row asks)."""
+    return importlib.util.find_spec("tensorboard") is not None
 
 
 def writer(folder: Path, purge_step: int | None = None):
