@@ -45,7 +45,7 @@ from worldmodels.control.snapshots import latest_snapshot, load_snapshot, save_s
 from worldmodels.core import seeding
 from worldmodels.core.artefacts import load_npz, save_npz
 from worldmodels.core.cli import resolve
-from worldmodels.core.devices import set_threads
+from worldmodels.core.devices import set_threads, torch_device
 from worldmodels.core.errors import UserError, report_errors
 from worldmodels.core.executors import Stragglers, make_executor
 from worldmodels.core.layout import finish_stage, prepare_stage, stage_dir, stage_status, stage_threads
@@ -205,6 +205,8 @@ def train_controller(settings: ControllerSettings) -> Path:
                                               game_spec(settings.game).action_dim)
     folder = prepare_stage(settings, STAGE, inputs(settings))
     set_threads(stage_threads(folder) if settings.in_dream else 1)  # real episodes run in the workers
+    if settings.in_dream:  # the dreams batch the population on CUDA with --gpu; real episodes load their own
+        model = model.to(torch_device(settings.gpu))
     starts = first_latents(settings, model_settings["z_dim"]) if settings.in_dream else None
 
     if settings.in_dream and settings.dream_check and not (folder / dream_check.CSV).exists():

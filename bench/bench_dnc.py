@@ -59,6 +59,7 @@ import torch.nn.functional as F  # noqa: E402
 from dnc import DNC  # noqa: E402
 from dnc.fast import threads as fast_threads  # noqa: E402
 from dnc.fast.perf import count_saved, tune_allocator  # noqa: E402
+from worldmodels.core.devices import torch_device  # noqa: E402
 from worldmodels.memory.mdnrnn import MDNRNN, model_loss  # noqa: E402
 
 EPS = 1e-6
@@ -297,7 +298,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     fast_threads.KERNEL_THREADS = a.kernel_threads
     tuned = False if a.no_tune_allocator else tune_allocator()
-    device = torch.device("cuda" if a.gpu and torch.cuda.is_available() else "cpu")
+    device = torch_device(a.gpu)  # without CUDA: one line on stderr, then the CPU
     if a.against is not None:
         return against(a, device)
     repeats = a.repeats if a.repeats is not None else 3 if a.quick else 5

@@ -127,3 +127,19 @@ def test_temporaries_of_an_interrupted_writer_are_removed(tmp_path):
     (tmp_path / "rollout_000002.npz").write_bytes(b"y")
     assert remove_temporaries(tmp_path) == 1
     assert [p.name for p in tmp_path.iterdir()] == ["rollout_000002.npz"]
+
+
+def test_a_snapshot_of_another_devices_generator_is_refused_in_one_line(tmp_path):
+    import torch
+
+    from worldmodels.core.checkpoints import load_snapshot, save_snapshot
+
+    model = torch.nn.Linear(2, 2)
+    optimizer = torch.optim.Adam(model.parameters())
+    path = tmp_path / "snapshot.npz"
+    save_snapshot(path, model, optimizer, torch.Generator().manual_seed(1), {"epoch": 1}, {})
+    data = dict(load_npz(path))
+    data["rng"] = data["rng"][:16]  # a CUDA generator's state (a seed and an offset), not the CPU's 5,056 bytes
+    save_npz(path, {k: v for k, v in data.items() if k != "settings"}, {})
+    with pytest.raises(UserError, match=r"snapshot.npz: its random generator is not a cpu generator"):
+        load_snapshot(path, model, optimizer, torch.Generator())

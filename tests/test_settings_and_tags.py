@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.conftest import ROOT
-from worldmodels.core import tags
+from worldmodels.core import devices, tags
 from worldmodels.core.cli import resolve
 from worldmodels.core.devices import torch_device
 from worldmodels.core.errors import USER_ERRORS, UserError
@@ -297,8 +297,11 @@ def test_a_closed_output_pipe_ends_the_listing_quietly():
     assert listing.wait() in (1, -13)  # quiet exit 1, or SIGPIPE on a line already buffered
 
 
-def test_gpu_without_cuda_is_one_line_on_stderr(capsys, monkeypatch):
+def test_gpu_without_cuda_is_one_line_on_stderr_once_per_process(capsys, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(devices, "_warned_no_cuda", False)  # as in a fresh process
+    # the Vision and the Model of one `python -m worldmodels.run` each ask for the device
     assert torch_device(True).type == "cpu" and torch_device(False).type == "cpu"
+    assert torch_device(True).type == "cpu"
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err == "warning: --gpu given but CUDA is not available; using the CPU\n"

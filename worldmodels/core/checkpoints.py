@@ -60,8 +60,15 @@ def rng_arrays(generator: torch.Generator, prefix: str) -> dict[str, np.ndarray]
     return {f"{prefix}rng": generator.get_state().numpy()}
 
 
-def load_rng(generator: torch.Generator, data: dict, prefix: str) -> None:
-    generator.set_state(torch.from_numpy(np.array(data[f"{prefix}rng"])))
+def load_rng(generator: torch.Generator, data: dict, prefix: str, path="snapshot") -> None:
+    """Restore `generator`; a state of another device's generator (a training started on the CPU and
+    resumed with --gpu, or the other way) is a UserError naming `path`."""
+    try:
+        generator.set_state(torch.from_numpy(np.array(data[f"{prefix}rng"])))
+    except RuntimeError as error:
+        raise UserError(f"{path}: its random generator is not a {generator.device.type} generator (the training "
+                        "started on another device); resume it with --gpu as it started, or pass --no_resume "
+                        "to start over") from error
 
 
 def save_snapshot(path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, generator: torch.Generator,
@@ -78,7 +85,7 @@ def load_snapshot(path, model: torch.nn.Module, optimizer: torch.optim.Optimizer
     data = load_npz(path)
     load_module(model, data, path, "model/")
     load_optimizer(optimizer, data, "optimizer/")
-    load_rng(generator, data, "")
+    load_rng(generator, data, "", path)
     return json.loads(str(data["progress"])), data["settings"]
 
 

@@ -7,14 +7,22 @@ import sys
 
 import torch
 
+NO_CUDA_WARNING = "warning: --gpu given but CUDA is not available; using the CPU"
+"""What `torch_device` prints on stderr when `--gpu` finds no CUDA device."""
+
+_warned_no_cuda = False  # whether this process has printed NO_CUDA_WARNING
+
 
 def torch_device(gpu: bool) -> torch.device:
     """CUDA with `gpu` when torch sees a CUDA device; else the CPU, saying so on stderr in one line when
-    `gpu` asked for CUDA."""
+    `gpu` asked for CUDA: once per process, since `python -m worldmodels.run` runs every stage (the
+    Vision, the Model, an evaluation) in one process."""
+    global _warned_no_cuda
     if gpu and torch.cuda.is_available():
         return torch.device("cuda")
-    if gpu:
-        print("warning: --gpu given but CUDA is not available; using the CPU", file=sys.stderr)
+    if gpu and not _warned_no_cuda:
+        print(NO_CUDA_WARNING, file=sys.stderr)
+        _warned_no_cuda = True
     return torch.device("cpu")
 
 
