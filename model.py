@@ -153,6 +153,23 @@ def epoch_batches(lengths: np.ndarray, batch_size: int, pool: int, rng: np.rando
     return [batches[i] for i in rng.permutation(len(batches))]
 
 
+def train_chunk(model, optimizer, z, a, done, mask, state, settings: ModelSettings):
+    """One Adam step of truncated backprop over a chunk of `S` steps: inputs `z` (S+1, B, D) (the last
+    row is only a target), actions `a` (S, B, A), `done` and `mask` (S, B). Returns the losses (total,
+    prediction, done) and the state, detached, to carry into the next chunk; a non-finite loss takes
+    no step (the caller stops on it)."""
+    prediction, state = model(z[:-1], a, state)
+    loss, nll, done_loss = model_loss(prediction, z[1:], done, mask, settings.done_pos_weight)
+    if not math.isfinite(loss.item()):
+        return (math.nan,) * 3, state
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if settings.gradient_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), settings.gradient_clip)
+    optimizer.step()
+    return (loss.item(), nll.item(), done_loss.item()), state.detach()
+
+
 def train_epoch(model, optimizer, episodes, settings: ModelSettings, epoch: int, device, bar) -> dict:
     """One epoch of teacher forcing with truncated backprop (thesis 3.1.3)."""
     lengths = np.array([len(e.actions) for e in episodes])
@@ -166,20 +183,13 @@ def train_epoch(model, optimizer, episodes, settings: ModelSettings, epoch: int,
         state = None
         for t0 in range(0, a.shape[0], settings.sequence_length):
             t1 = min(t0 + settings.sequence_length, a.shape[0])
-            prediction, state = model(z[t0:t1], a[t0:t1], state)
-            loss, nll, done_loss = model_loss(prediction, z[t0 + 1:t1 + 1], done[t0:t1], mask[t0:t1],
-                                              settings.done_pos_weight)
-            if not math.isfinite(loss.item()):
+            losses, state = train_chunk(model, optimizer, z[t0:t1 + 1], a[t0:t1], done[t0:t1], mask[t0:t1],
+                                        state, settings)
+            if not math.isfinite(losses[0]):
                 raise UserError(f"NaN loss at epoch {epoch + 1}, batch {number + 1}; "
                                 "the last good snapshot is kept (try a lower --learning_rate or --gradient_clip)")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if settings.gradient_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), settings.gradient_clip)
-            optimizer.step()
-            state = state.detach()
             n = int(mask[t0:t1].sum())
-            sums += np.array([loss.item(), nll.item(), done_loss.item()]) * n
+            sums += np.array(losses) * n
             steps += n
         bar.update(int(batch.mask.sum()))
     return dict(zip(["loss", loss_name(model), "done_loss"], sums / max(steps, 1), strict=True)) | {"steps": steps}

@@ -125,6 +125,21 @@ def sample_collage(vae, frames: np.ndarray, z: torch.Tensor, device) -> np.ndarr
     return upscale(collage([vae.frames_to_images(row) for row in rows]), 2)
 
 
+def train_step(vae, optimizer, x: torch.Tensor, generator: torch.Generator, kl_tolerance: float,
+               use_bf16: bool) -> tuple[float, float, float]:
+    """One Adam step on the batch `x` (B, ...); returns its loss, reconstruction loss and KL. A
+    non-finite loss takes no step (the caller stops on it)."""
+    with autocast(x.device, use_bf16):
+        reconstruction, mu, logvar = vae(x, generator)
+        loss, r_loss, kl = vae_loss(x, reconstruction, mu, logvar, kl_tolerance, vae.variational)
+    if not math.isfinite(loss.item()):
+        return math.nan, math.nan, math.nan
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.item(), r_loss.item(), kl.item()
+
+
 def train(settings: VisionSettings, folder: Path, paths: list[Path], device: torch.device) -> None:
     """Train the Vision (thesis 3.1.2, 4.3.1.2), resuming from the snapshot if there is one."""
     torch.manual_seed(settings.seed)  # the initial weights
@@ -151,23 +166,17 @@ def train(settings: VisionSettings, folder: Path, paths: list[Path], device: tor
                 resume = epoch == progress["epoch"]
                 for batch in stream.epoch(epoch, progress["chunk"] if resume else 0,
                                           progress["batch"] if resume else 0):
-                    x = vae.frames_to_tensor(batch.frames, device)
-                    with autocast(device, use_bf16):
-                        reconstruction, mu, logvar = vae(x, generator)
-                        loss, r_loss, kl = vae_loss(x, reconstruction, mu, logvar, settings.kl_tolerance,
-                                                    vae.variational)
-                    if not math.isfinite(loss.item()):
+                    losses = train_step(vae, optimizer, vae.frames_to_tensor(batch.frames, device), generator,
+                                        settings.kl_tolerance, use_bf16)
+                    if not math.isfinite(losses[0]):
                         raise UserError(f"NaN loss at epoch {epoch + 1}, batch {progress['iteration'] + 1}; "
                                         f"the last good snapshot {snapshot} is kept (try a lower --learning_rate)")
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    optimizer.step()
-                    sums += (loss.item(), r_loss.item(), kl.item())
+                    sums += losses
                     frames_seen += len(batch.frames)
                     progress.update(epoch=epoch, chunk=batch.chunk, batch=batch.index + 1,
                                     iteration=progress["iteration"] + 1)
                     bar.update()
-                    bar.set_postfix(loss=f"{loss.item():.1f}", kl=f"{kl.item():.1f}")
+                    bar.set_postfix(loss=f"{losses[0]:.1f}", kl=f"{losses[2]:.1f}")
                     if progress["iteration"] % settings.snapshot_interval == 0:
                         n = frames_seen / len(batch.frames) or 1
                         log.write(dict(iteration=progress["iteration"], epoch=epoch + 1,

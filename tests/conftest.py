@@ -11,6 +11,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+# The runner's estimate before each stage times a second of the stage's code: tests of the runner
+# would spend minutes on it. tests/test_estimate.py turns it on where it is what is tested.
+os.environ.setdefault("WORLDMODELS_ESTIMATE", "0")
 
 
 @pytest.fixture

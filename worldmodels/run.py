@@ -15,45 +15,26 @@ reconstruction test the Visions it compares.
 
     python -m worldmodels.run dtc-quick/mdn-dnc --cores 2
     python -m worldmodels.run ptc-quick/no-vision/model-dnc --cores 2   # rollouts, both Models, the test
+    python -m worldmodels.run dtc/mdn-dnc --estimate   # the work, time, disk and memory of each step, first
+
+Before each stage starts, the runner prints its estimate (`worldmodels.estimate`: a second of the
+stage's own code timed at its sizes); WORLDMODELS_ESTIMATE=0 leaves it out.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
-from pathlib import Path
-from types import ModuleType
 
+from worldmodels import estimate
 from worldmodels.core import tags
 from worldmodels.core.artefacts import remove_temporaries
 from worldmodels.core.cli import resolve
 from worldmodels.core.errors import UserError, report_errors
 from worldmodels.core.layout import is_shared, lock_stage, release_locks, stage_dir
 from worldmodels.core.settings import STAGES
-
-ROOT = Path(__file__).resolve().parents[1]
-SECTIONS = {"random_rollouts": "3.1.1", "vision": "3.1.2", "model": "3.1.3", "controller": "3.1.4",
-            "test": "3.1.5"}
-SCRIPTS = {"random_rollouts": "random_rollouts.py", "vision": "vision.py", "model": "model.py",
-           "controller": "controller.py", "test": "test.py"}
-
-
-def load_stage(stage: str) -> ModuleType | None:
-    """The stage script as a module (it lives at the top of the checkout), or None if absent."""
-    path = ROOT / SCRIPTS[stage]
-    if not path.is_file():
-        return None
-    name = f"_stage_{stage}"  # not the script's own name: `test` would shadow the standard library's
-    if name not in sys.modules:
-        # By its file: the scripts are a checkout's, not installed modules (`test` and `model` are no
-        # names to install; `test` would shadow the standard library's).
-        spec = importlib.util.spec_from_file_location(name, path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+from worldmodels.stages import SCRIPTS, SECTIONS, flags_taken, load_stage
 
 
 def run_stage(tag: str, stage: str, flags: list[str], label: str | None = None) -> bool:
@@ -89,6 +70,8 @@ def run_stage(tag: str, stage: str, flags: list[str], label: str | None = None) 
                 argv = [*argv, "--no_resume"]
             elif state.reason not in ("not started", ""):
                 print(f"[{label}] {state.reason}")
+            if estimate.enabled():
+                print(estimate.stage_line(tag, stage, flags))
             print(f"[{label}] {SCRIPTS[stage]} {' '.join(argv)}")
             module.main(argv)
         finally:
@@ -112,18 +95,6 @@ def run_upstream(tag: str, until: str, flags: list[str]) -> None:
     for stage in stages[:stages.index(until) + 1]:
         if not run_stage(tag, stage, flags, label=f"{stage} of {tag}"):
             raise UserError(f"{SCRIPTS[stage]} (thesis {SECTIONS[stage]}) is not built yet; {tag}'s {until} needs it")
-
-
-def flags_taken(accepted: set[str], flags: list[str]) -> tuple[list[str], list[str]]:
-    """Split `flags` into those an evaluation takes and the others (each flag with its values): the
-    stages' own (--snapshot_interval, --rollouts_from, ...) mean nothing to it."""
-    taken, others, keep = [], [], False
-    for item in flags:
-        if item.startswith("--"):
-            name = item[2:].split("=")[0]
-            keep = name in accepted or (name.startswith("no-") and name[3:] in accepted)  # --no-gpu
-        (taken if keep else others).append(item)
-    return taken, others
 
 
 def run_evaluation(tag: str, name: str, step_flags: list[str], flags: list[str]) -> None:
@@ -182,8 +153,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("tag", help="the experiment tag (python -m worldmodels.tags lists them, and shows "
                                     "a tag's pipeline), or a tag file of your own, PATH.toml")
     parser.add_argument("flags", nargs=argparse.REMAINDER,
-                        help="run-time flags passed to every step, e.g. --data_dir DIR --cores N")
+                        help="run-time flags passed to every step, e.g. --data_dir DIR --cores N; with "
+                             "--estimate among them, print what each step will do and cost here instead "
+                             "(worldmodels.estimate), running nothing")
     args = parser.parse_args(argv)
+    if "--estimate" in args.flags:
+        flags = [f for f in args.flags if f != "--estimate"]
+        tags.pipeline(args.tag)  # an unknown tag fails here, before any calibration
+        check_pipeline(args.tag, flags)
+        estimate.print_estimate(args.tag, flags)
+        return
     run(args.tag, args.flags)
 
 

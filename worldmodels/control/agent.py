@@ -92,3 +92,10 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
 
     return replayed_after_a_crash(play, drop, f"episode of seed {job.env_seed}")
 
+
+
+def forget_worker(folder: str) -> None:
+    """Close and forget what `run_episode` built in this process for the files under `folder` (the
+    estimate's calibration plays in the main process)."""
+    for key in [k for k in _WORKER if k[0].startswith(folder)]:
+        _WORKER.pop(key)[0].close()

@@ -110,6 +110,12 @@ def _drop_env(game: str, frame_resize: int, max_episode_steps: int) -> None:
         env.close()
 
 
+def close_envs() -> None:
+    """Close every environment this process keeps for its rollouts."""
+    for key in list(_ENVS):
+        _drop_env(*key)
+
+
 def play_rollout(env, policy: RandomPolicy, env_seed: int, action_dim: int) -> dict[str, np.ndarray]:
     """Play one episode: the frame before each action and the last one, and what each action gave."""
     frame, _ = env.reset(seed=env_seed)

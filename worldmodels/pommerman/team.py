@@ -194,6 +194,13 @@ def run_team_game(job: TeamJob) -> GameResult:
     return play_team_game(_WORKER[env_key], vision, model, job)
 
 
+def forget_worker(folder: str) -> None:
+    """Forget the Visions and Models `run_team_game` loaded in this process from under `folder`, and
+    its environments (the estimate's calibration plays in the main process)."""
+    for key in [k for k in _WORKER if k[0] == "env" or str(k[0]).startswith(folder)]:
+        _WORKER.pop(key)
+
+
 def play_games(executor, jobs: list[TeamJob]) -> list[GameResult]:
     """The results of `jobs` (in their order), played through `executor` (processes or Dask)."""
     results: dict[int, GameResult] = {}
