@@ -73,6 +73,7 @@ THESIS_TAGS = [t for t in tags.names() if not t.startswith("smoke/") and "-quick
 
 def test_every_thesis_tag_is_estimated_without_writing_anything(tmp_path, monkeypatch):
     monkeypatch.setattr(estimate, "CALIBRATION_SECONDS", 0.05)
+    monkeypatch.setattr(estimate, "CALIBRATION_STEPS", 8)
     assert {"dtc/mdn-dnc", "cr0/mdn-lstm", "ptc/no-vision/model-dnc", "ptc/mdn-lstm"} <= set(THESIS_TAGS)
     flags = ["--data_dir", str(tmp_path / "data"), "--cores", "2"]
     workspace = estimate.Workspace(2)

@@ -36,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import importlib
+import json
 import math
 import os
 import resource
@@ -63,7 +64,7 @@ from worldmodels.core.cli import resolve
 from worldmodels.core.devices import bf16_supported, set_threads
 from worldmodels.core.executors import resolve_cores
 from worldmodels.core.layout import stage_dir
-from worldmodels.core.settings import STAGES, to_dict
+from worldmodels.core.settings import STAGES, identity, to_dict
 from worldmodels.data.rollouts import (
     AGENTS_PER_GAME,
     close_envs,
@@ -230,6 +231,11 @@ class Workspace:
         return self.cache[key]
 
 
+def key_of(settings, **more) -> str:
+    """What a calibration of these settings depends on: their identity (not the run-time flags)."""
+    return json.dumps(identity(settings) | more, sort_keys=True, default=str)
+
+
 def stage_module(stage: str):
     return load_stage(stage)
 
@@ -329,31 +335,16 @@ def estimate_vision(ws: Workspace, argv: list[str]) -> list[Estimate]:
     else:
         chunks = [train[i:i + settings.chunk_rollouts] for i in range(0, len(train), settings.chunk_rollouts)]
         batches = settings.epoch * sum(math.ceil((c + 1).sum() / settings.batch_size) for c in chunks)
-    frames = load_frames(data.paths[0])
-    vae = build_vision(to_dict(settings)).to(memory_format=torch.channels_last)
-    vision = stage_module("vision")
-    device = torch.device("cpu")
-    use_bf16 = vae.autocast_bf16 and bf16_supported(device)
-    optimizer = torch.optim.Adam(vae.parameters(), lr=settings.learning_rate)
-    generator = torch.Generator().manual_seed(settings.seed)
-    batch = frames[np.arange(settings.batch_size) % len(frames)]
-    x = vae.frames_to_tensor(batch, device)
-    with threads(ws.cores):
-        per_batch = timed(lambda: vision.train_step(vae, optimizer, x, generator, settings.kl_tolerance, use_bf16))
-        with count_saved(exclude=list(vae.parameters())) as saved:
-            vae(x, generator)
-    with threads(1):  # the encoding runs in --cores workers of one thread
-        per_frame = timed(lambda: encode_frames(vae, batch)) / len(batch)
-        mu, logvar = encode_frames(vae, batch)
-    latent_bytes = len(save_bytes({"mu": mu, "logvar": logvar})) / len(batch)
+    rates = vision_rates(ws, settings, data.paths[0])
+    per_batch, per_frame, latent_bytes, activations, vae, use_bf16, frame_bytes = rates
     chunk_frames = int(np.sort(lengths + 1)[::-1][:settings.chunk_rollouts].sum())
-    held = 2 * chunk_frames * batch[0].nbytes  # a chunk of frames and the next one, prefetched
-    status = vision.status(settings)
+    held = 2 * chunk_frames * frame_bytes  # a chunk of frames and the next one, prefetched
+    status = stage_module("vision").status(settings)
     folder = folder_of(settings, "vision")
     trained = [
         projected("vision", folder, f"{settings.epoch} epoch(s) x {len(train):,} rollouts: {batches:,} batches of "
                   f"{settings.batch_size}", 0.0 if status.complete else per_batch, batches, batches,
-                  disk=training_disk(vae), memory=resident_bytes() + held + saved.nbytes + training_memory(vae),
+                  disk=training_disk(vae), memory=resident_bytes() + held + activations + training_memory(vae),
                   basis=f"{per_batch:.3f} s per batch on {ws.cores} thread(s)"
                         + (" with bf16" if use_bf16 else ""), complete=status.complete, counts={"batches": batches}),
     ]
@@ -364,6 +355,32 @@ def estimate_vision(ws: Workspace, argv: list[str]) -> list[Estimate]:
                              basis=f"{1e6 * per_frame:.0f} us per frame on one core", complete=status.complete,
                              counts={"frames": int(total)}))
     return trained
+
+
+def vision_rates(ws: Workspace, settings, frames_path: str) -> tuple:
+    """For the Vision of these settings (once per its identity): seconds per training batch on the
+    stage's threads, seconds per frame encoded on one thread, the bytes per frame of its latent files,
+    the activation bytes of a batch, the model, whether bf16 is used, and the bytes of a frame."""
+    def make():
+        frames = load_frames(frames_path)
+        vae = build_vision(to_dict(settings)).to(memory_format=torch.channels_last)
+        device = torch.device("cpu")
+        use_bf16 = vae.autocast_bf16 and bf16_supported(device)
+        optimizer = torch.optim.Adam(vae.parameters(), lr=settings.learning_rate)
+        generator = torch.Generator().manual_seed(settings.seed)
+        batch = frames[np.arange(settings.batch_size) % len(frames)]
+        x = vae.frames_to_tensor(batch, device)
+        train_step = stage_module("vision").train_step
+        with threads(ws.cores):
+            per_batch = timed(lambda: train_step(vae, optimizer, x, generator, settings.kl_tolerance, use_bf16))
+            with count_saved(exclude=list(vae.parameters())) as saved:
+                vae(x, generator)
+        with threads(1):  # the encoding runs in --cores workers of one thread
+            per_frame = timed(lambda: encode_frames(vae, batch)) / len(batch)
+            mu, logvar = encode_frames(vae, batch)
+        latent_bytes = len(save_bytes({"mu": mu, "logvar": logvar})) / len(batch)
+        return per_batch, per_frame, latent_bytes, saved.nbytes, vae, use_bf16, batch[0].nbytes
+    return ws.once(("vision", key_of(settings)), make)
 
 
 def save_bytes(arrays: dict) -> bytes:
@@ -407,7 +424,7 @@ def chunk_plan(settings, lengths: np.ndarray) -> tuple[int, int]:
 def model_rates(ws: Workspace, settings, described: dict) -> tuple[float, float, int, torch.nn.Module]:
     """Seconds per step of a full batch, trained and predicted (no gradient), the activation bytes of a
     --sequence_length chunk, and the model."""
-    key = ("model", tuple(sorted((k, str(v)) for k, v in described.items() if k not in ("data_dir", "tag"))))
+    key = ("model", key_of(settings, z_dim=described["z_dim"], action_dim=described["action_dim"]))
 
     def make():
         torch.manual_seed(0)
@@ -492,7 +509,8 @@ def episode_rate(ws: Workspace, argv: list[str], settings) -> EpisodeCost:
         cost = episode_cost(play, spec.max_episode_steps if spec.pixels else GAME_STEPS)
         forget_worker(str(ws.folder))  # an idle ViZDoom engine slows what this process times next
         return cost
-    return ws.once(("episode", tuple(argv)), make)
+    key = (key_of(settings), key_of(resolve("vision", argv)), key_of(resolve("model", argv)))
+    return ws.once(("episode", key), make)
 
 
 def dream_rate(ws: Workspace, argv: list[str], settings, described: dict) -> float:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import operator
 import os
@@ -260,8 +261,10 @@ SETTINGS = {
 # --------------------------------------------------------------------------------------------------
 # Types of fields, for the command line and for tag files.
 
+@functools.cache
 def field_types(cls) -> dict[str, Any]:
-    """The resolved type annotation of every field of a settings dataclass."""
+    """The resolved type annotation of every field of a settings dataclass (once per class: resolving
+    them is most of what reading a tag costs)."""
     return typing.get_type_hints(cls)
 
 
