@@ -32,7 +32,15 @@ def by_step(rows) -> dict:
     return {row.step: row for row in rows}
 
 
-def test_the_work_counted_is_the_work_the_smoke_stages_do(tmp_path, monkeypatch, capsys):
+@pytest.fixture
+def quick_calibration(monkeypatch):
+    """Calibrations of a few calls each: the tests check what is counted, not how well it is timed."""
+    monkeypatch.setattr(estimate, "CALIBRATION_SECONDS", 0.05)
+    monkeypatch.setattr(estimate, "CALIBRATION_STEPS", 8)
+    monkeypatch.setattr(estimate, "CALIBRATION_EPISODES", (5, 25))
+
+
+def test_the_work_counted_is_the_work_the_smoke_stages_do(tmp_path, monkeypatch, capsys, quick_calibration):
     monkeypatch.setenv("WORLDMODELS_ESTIMATE", "1")
     flags = ["--data_dir", str(tmp_path / "data"), "--cores", "1"]
     before = by_step(estimate.estimate_pipeline(TAG, flags))
@@ -71,9 +79,7 @@ def test_the_work_counted_is_the_work_the_smoke_stages_do(tmp_path, monkeypatch,
 THESIS_TAGS = [t for t in tags.names() if not t.startswith("smoke/") and "-quick/" not in t]
 
 
-def test_every_thesis_tag_is_estimated_without_writing_anything(tmp_path, monkeypatch):
-    monkeypatch.setattr(estimate, "CALIBRATION_SECONDS", 0.05)
-    monkeypatch.setattr(estimate, "CALIBRATION_STEPS", 8)
+def test_every_thesis_tag_is_estimated_without_writing_anything(tmp_path, quick_calibration):
     assert {"dtc/mdn-dnc", "cr0/mdn-lstm", "ptc/no-vision/model-dnc", "ptc/mdn-lstm"} <= set(THESIS_TAGS)
     flags = ["--data_dir", str(tmp_path / "data"), "--cores", "2"]
     workspace = estimate.Workspace(2)
@@ -94,8 +100,7 @@ def test_every_thesis_tag_is_estimated_without_writing_anything(tmp_path, monkey
     assert not workspace.folder.exists()
 
 
-def test_the_estimate_flag_prints_the_table_and_runs_nothing(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(estimate, "CALIBRATION_SECONDS", 0.05)
+def test_the_estimate_flag_prints_the_table_and_runs_nothing(tmp_path, capsys, quick_calibration):
     run.main([TAG, "--estimate", "--data_dir", str(tmp_path / "data"), "--cores", "1"])
     out = capsys.readouterr().out
     assert out.startswith(f"estimate for {TAG} on 1 core(s)")
@@ -111,7 +116,7 @@ def test_an_episode_cost_is_fitted_from_short_and_long_episodes():
     def play(index: int, steps: int) -> tuple[float, int]:
         played.append(steps)
         return 0.25 + 0.01 * steps + (0.5 if index in (1, 3) else 0.0), steps  # episodes 1 and 3 are slowed
-    cost = estimate.episode_cost(play, cap=2100)
+    cost = estimate.episode_cost(play, cap=2100)  # episodes of 10 and 100 steps (CALIBRATION_EPISODES)
     assert played == [10, 10, 10, 100, 100]
     assert cost.per_step == pytest.approx(0.01) and cost.per_episode == pytest.approx(0.25)
     assert cost.seconds(3, 1000) == pytest.approx(3 * 0.25 + 10.0)

@@ -87,6 +87,9 @@ CALIBRATION_SECONDS = 1.0
 CALIBRATION_STEPS = 32
 """At most this many steps in a timed Model chunk or dream: the cost per step is steady by then."""
 
+CALIBRATION_EPISODES = (10, 100)
+"""The steps of the short and the long episodes an episode's cost is fitted to (`episode_cost`)."""
+
 
 @dataclass
 class Estimate:
@@ -115,9 +118,11 @@ def projected(step, folder, work, per_unit: float, low_units: float, high_units:
 
 # -------------------------------------------------------------------------------------- measuring
 
-def timed(call: Callable[[], object], budget: float = CALIBRATION_SECONDS, least: int = 3) -> float:
+def timed(call: Callable[[], object], least: int = 3) -> float:
     """Seconds of one `call()`, after a warm-up call: the fastest of at least `least` calls, more while
-    within `budget` (on a shared machine noise only slows a call, so the fastest is the steadiest)."""
+    within `CALIBRATION_SECONDS` (on a shared machine noise only slows a call, so the fastest is the
+    steadiest)."""
+    budget = CALIBRATION_SECONDS
     call()
     times, start = [], time.perf_counter()
     while len(times) < least or time.perf_counter() - start < budget:
@@ -159,12 +164,13 @@ class EpisodeCost:
 
 
 def episode_cost(play: Callable[[int, int], tuple[float, int]], cap: int) -> EpisodeCost:
-    """Fit `EpisodeCost` to episodes cut at 10 and at 100 steps (`play(index, steps)` plays episode
-    `index` for at most `steps`, returning its seconds and steps), after a warm-up episode that builds
-    the environment; the faster of two of each length, since noise only slows."""
-    play(0, min(cap, 10))
-    short, long = (min(play(i, min(cap, n)) for i in ids) for n, ids in ((10, (1, 2)), (100, (3, 4))))
-    if long[1] <= short[1]:  # episodes that end before 10 steps
+    """Fit `EpisodeCost` to episodes cut at `CALIBRATION_EPISODES` steps, short and long (`play(index,
+    steps)` plays episode `index` for at most `steps`, returning its seconds and steps), after a warm-up
+    episode that builds the environment; the faster of two of each length, since noise only slows."""
+    few, many = CALIBRATION_EPISODES
+    play(0, min(cap, few))
+    short, long = (min(play(i, min(cap, n)) for i in ids) for n, ids in ((few, (1, 2)), (many, (3, 4))))
+    if long[1] <= short[1]:  # episodes that end before the short ones' cut
         return EpisodeCost(long[0] / max(long[1], 1), 0.0)
     per_step = max(long[0] - short[0], 0.0) / (long[1] - short[1])
     return EpisodeCost(per_step, max(short[0] - per_step * short[1], 0.0))
