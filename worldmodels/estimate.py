@@ -284,7 +284,8 @@ def measure_rollouts(ws: Workspace, settings) -> Rollouts:
     frames = sum(views * (r.steps + 1) for r in results)
     lengths = [settings.max_episode_steps if r.steps >= cap and not r.terminated else r.steps for r in results]
     files = sorted(str(p) for p in folder.glob("rollout_*.npz"))
-    expected = np.full(settings.num_rollouts, float(np.mean(lengths)))
+    # The rollouts' lengths drawn from the calibration's, so that batches pad as they will (seeded).
+    expected = np.random.default_rng(settings.seed).choice(np.array(lengths, float), settings.num_rollouts)
     return Rollouts(expected, np.repeat(expected, views), cost, sum(r.bytes for r in results) / frames, False, files)
 
 
@@ -632,9 +633,10 @@ def estimate_evaluation(ws: Workspace, tag: str, name: str, step_flags: list[str
     module = importlib.import_module(f"worldmodels.{name}")
     taken, _ = stage_module_flags(module, flags)
     argv = ["--tag", tag, *step_flags, *taken]
-    if module.is_complete(argv):
-        return [Estimate(name, tag, "complete", 0.0, 0.0, 0.0, 0, 0, "", complete=True)]
     own = ["--tag", tag, *flags]
+    folder = f"{resolve('random_rollouts', own).game}/{tags.folder_name(tag)}/test"
+    if module.is_complete(argv):
+        return [Estimate(name, folder, "complete", 0.0, 0.0, 0.0, 0, 0, "", complete=True)]
     data = rollouts_of(ws, rollout_settings(own))
     games = int(getattr(module.resolve_settings(argv), "rollouts", 0)) if hasattr(module, "resolve_settings") \
         else int(module.parse(argv)[0].games)
@@ -657,7 +659,7 @@ def estimate_evaluation(ws: Workspace, tag: str, name: str, step_flags: list[str
                 per_step += 2 * timed(lambda v=vae, f=frames_in: encode_frames(v, f)) / len(frames_in)  # and decode
         work, basis = f"{games} fresh games, {frames:,.0f} frames reconstructed", "the Visions' encoding"
     seconds = play + per_step * frames
-    return [Estimate(name, f"{tag}: test", work, seconds, seconds, seconds, 0, resident_bytes(),
+    return [Estimate(name, folder, work, seconds, seconds, seconds, 0, resident_bytes(),
                      f"random games: {data.cost}; then {basis}")]
 
 
@@ -711,19 +713,19 @@ def format_table(tag: str, rows: list[Estimate], cores: int) -> str:
     own = tags.folder_name(tag)
     lines = [f"estimate for {tag} on {cores} core(s) (each rate timed here just now; a range where the episodes' "
              "lengths depend on training, from random episodes' to the cap's):",
-             f"{'step':34} {'time':>15} {'disk':>9} {'memory':>9}  work; basis"]
+             f"{'step':42} {'time':>15} {'disk':>9} {'memory':>9}  work; basis"]
     for row in rows:
         experiment = row.folder.split("/")[1] if row.folder.count("/") >= 2 else row.folder
         step = row.step if experiment == own else f"{row.step} ({experiment})"
-        lines.append(f"{step:34} {span(row):>15} {mb(row.disk):>9} {mb(row.memory):>9}  {row.work}; {row.basis}")
+        lines.append(f"{step:42} {span(row):>15} {mb(row.disk):>9} {mb(row.memory):>9}  {row.work}; {row.basis}")
     bounded = [r for r in rows if not r.open_ended]
     total, low, high = (sum(getattr(r, k) for r in bounded) for k in ("seconds", "low", "high"))
     peak = max((r.memory for r in rows), default=0)
-    lines.append(f"{'total':34} {duration(total):>15} {mb(sum(r.disk for r in rows)):>9} {mb(peak):>9}  "
+    lines.append(f"{'total':42} {duration(total):>15} {mb(sum(r.disk for r in rows)):>9} {mb(peak):>9}  "
                  f"(range {duration(low)} to {duration(high)})")
     for row in rows:
         if row.open_ended:
-            lines.append(f"{'':34} plus {span(row)} for each generation of the {row.step} until its target")
+            lines.append(f"{'':42} plus {span(row)} for each generation of the {row.step} until its target")
     return "\n".join(lines)
 
 
