@@ -133,8 +133,13 @@ def timed(call: Callable[[], object], least: int = 3) -> float:
 
 
 def resident_bytes() -> int:
-    """This process's peak resident size so far."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    """This process's resident size now (what a worker of the stage starts from); the peak so far where
+    /proc is not there."""
+    try:
+        with open("/proc/self/statm") as file:
+            return int(file.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 @contextlib.contextmanager
