@@ -37,6 +37,7 @@ def quick_calibration(monkeypatch):
     """Calibrations of a few calls each: the tests check what is counted, not how well it is timed."""
     monkeypatch.setattr(estimate, "CALIBRATION_SECONDS", 0.05)
     monkeypatch.setattr(estimate, "CALIBRATION_STEPS", 8)
+    monkeypatch.setattr(estimate, "DREAM_STEPS", 1)
     monkeypatch.setattr(estimate, "CALIBRATION_EPISODES", (5, 25))
 
 

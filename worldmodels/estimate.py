@@ -84,8 +84,12 @@ from worldmodels.vision.files import VISION_FILE, build_vision, encode_frames, s
 CALIBRATION_SECONDS = 1.0
 """How long each calibration times the stage's code (after a warm-up call), at least two calls."""
 
-CALIBRATION_STEPS = 32
-"""At most this many steps in a timed Model chunk or dream: the cost per step is steady by then."""
+CALIBRATION_STEPS = 128
+"""At most this many steps in a timed Model chunk (the thesis's --sequence_length: a shorter chunk
+keeps its activations in cache and steps about a third faster than the training does)."""
+
+DREAM_STEPS = 4
+"""A dream is timed over this many steps and twice as many (the difference is a step's cost)."""
 
 CALIBRATION_EPISODES = (10, 100)
 """The steps of the short and the long episodes an episode's cost is fitted to (`episode_cost`)."""
@@ -119,9 +123,9 @@ def projected(step, folder, work, per_unit: float, low_units: float, high_units:
 # -------------------------------------------------------------------------------------- measuring
 
 def timed(call: Callable[[], object], least: int = 3) -> float:
-    """Seconds of one `call()`, after a warm-up call: the fastest of at least `least` calls, more while
-    within `CALIBRATION_SECONDS` (on a shared machine noise only slows a call, so the fastest is the
-    steadiest)."""
+    """Seconds of one `call()`, after a warm-up call: the median of at least `least` calls, more while
+    within `CALIBRATION_SECONDS` (the fastest call, steadier on a shared machine, predicted the
+    Model's training about 20% fast: a stage meets the same noise the calibration does)."""
     budget = CALIBRATION_SECONDS
     call()
     times, start = [], time.perf_counter()
@@ -129,7 +133,7 @@ def timed(call: Callable[[], object], least: int = 3) -> float:
         begin = time.perf_counter()
         call()
         times.append(time.perf_counter() - begin)
-    return min(times)
+    return float(np.median(times))
 
 
 def resident_bytes() -> int:
@@ -299,8 +303,7 @@ def rollouts_of(ws: Workspace, settings) -> Rollouts:
     folder = stage_dir(settings, "random_rollouts")
 
     def make():
-        measured = ws.once(("calibrated", settings.game, settings.max_episode_steps, settings.frame_resize),
-                           lambda: measure_rollouts(ws, settings))
+        measured = ws.once(("calibrated", key_of(settings)), lambda: measure_rollouts(ws, settings))
         if stage_module("random_rollouts").status(settings).complete:
             ids = rollout_ids(folder)
             views = 1 if game_spec(settings.game).pixels else AGENTS_PER_GAME
@@ -348,7 +351,9 @@ def estimate_vision(ws: Workspace, argv: list[str]) -> list[Estimate]:
         chunks = [train[i:i + settings.chunk_rollouts] for i in range(0, len(train), settings.chunk_rollouts)]
         batches = settings.epoch * sum(math.ceil((c + 1).sum() / settings.batch_size) for c in chunks)
     rates = vision_rates(ws, settings, data.paths[0])
-    per_batch, per_frame, latent_bytes, activations, vae, use_bf16, frame_bytes = rates
+    per_batch, per_frame, per_read, latent_bytes, activations, vae, use_bf16, frame_bytes = rates
+    # Reading the frames (decompressing the rollout files) competes with the training for the same cores.
+    per_batch, per_frame = per_batch + settings.batch_size * per_read, per_frame + per_read
     chunk_frames = int(np.sort(lengths + 1)[::-1][:settings.chunk_rollouts].sum())
     held = 2 * chunk_frames * frame_bytes  # a chunk of frames and the next one, prefetched
     status = stage_module("vision").status(settings)
@@ -357,24 +362,28 @@ def estimate_vision(ws: Workspace, argv: list[str]) -> list[Estimate]:
         projected("vision", folder, f"{settings.epoch} epoch(s) x {len(train):,} rollouts: {batches:,} batches of "
                   f"{settings.batch_size}", 0.0 if status.complete else per_batch, batches, batches,
                   disk=training_disk(vae), memory=resident_bytes() + held + activations + training_memory(vae),
-                  basis=f"{per_batch:.3f} s per batch on {ws.cores} thread(s)"
+                  basis=f"{per_batch:.3f} s per batch on {ws.cores} thread(s), its frames read"
                         + (" with bf16" if use_bf16 else ""), complete=status.complete, counts={"batches": batches}),
     ]
     total = float((lengths + 1).sum())
     trained.append(projected("vision: latents", folder, f"{total:,.0f} frames encoded",
                              0.0 if status.complete else per_frame, total, total, min(ws.cores, len(lengths)),
                              disk=int(total * latent_bytes), memory=ws.cores * resident_bytes(),
-                             basis=f"{1e6 * per_frame:.0f} us per frame on one core", complete=status.complete,
+                             basis=f"{1e6 * per_frame:.0f} us per frame read and encoded on one core",
+                             complete=status.complete,
                              counts={"frames": int(total)}))
     return trained
 
 
 def vision_rates(ws: Workspace, settings, frames_path: str) -> tuple:
     """For the Vision of these settings (once per its identity): seconds per training batch on the
-    stage's threads, seconds per frame encoded on one thread, the bytes per frame of its latent files,
-    the activation bytes of a batch, the model, whether bf16 is used, and the bytes of a frame."""
+    stage's threads, seconds per frame encoded on one thread, seconds per frame read from a rollout
+    file (decompressed) on one thread, the bytes per frame of its latent files, the activation bytes
+    of a batch, the model, whether bf16 is used, and the bytes of a frame."""
     def make():
         frames = load_frames(frames_path)
+        with threads(1):
+            per_read = timed(lambda: load_frames(frames_path)) / len(frames)
         vae = build_vision(to_dict(settings)).to(memory_format=torch.channels_last)
         device = torch.device("cpu")
         use_bf16 = vae.autocast_bf16 and bf16_supported(device)
@@ -391,7 +400,7 @@ def vision_rates(ws: Workspace, settings, frames_path: str) -> tuple:
             per_frame = timed(lambda: encode_frames(vae, batch)) / len(batch)
             mu, logvar = encode_frames(vae, batch)
         latent_bytes = len(save_bytes({"mu": mu, "logvar": logvar})) / len(batch)
-        return per_batch, per_frame, latent_bytes, saved.nbytes, vae, use_bf16, batch[0].nbytes
+        return per_batch, per_frame, per_read, latent_bytes, saved.nbytes, vae, use_bf16, batch[0].nbytes
     return ws.once(("vision", key_of(settings)), make)
 
 
@@ -417,12 +426,16 @@ def model_described(argv: list[str]) -> dict:
     return to_dict(settings) | {"z_dim": z_dim, "action_dim": action_dim}
 
 
-def chunk_plan(settings, lengths: np.ndarray) -> tuple[int, int]:
-    """The training's (chunks, batch-steps) over every epoch: the batches `model.py` makes (its held-out
-    split and seeded batch plan), each cut into --sequence_length chunks."""
+def chunk_plan(settings, lengths: np.ndarray) -> tuple[int, int, int]:
+    """The training's (chunks, batch-steps) over every epoch, and the held-out evaluations' batch-steps:
+    the batches `model.py` makes (its held-out split and seeded batch plan; held-out rollouts sorted
+    by length), each training batch cut into --sequence_length chunks."""
     model = stage_module("model")
-    train, _ = model.split(list(range(len(lengths))), settings.validation_fraction, settings.seed)
+    train, held = model.split(list(range(len(lengths))), settings.validation_fraction, settings.seed)
     train_lengths = lengths[train].astype(int)
+    held_out = np.sort(lengths[held].astype(int))
+    evaluated = settings.epoch * int(sum(held_out[i:i + settings.batch_size].max()
+                                         for i in range(0, len(held_out), settings.batch_size)))
     chunks = steps = 0
     for epoch in range(settings.epoch):
         rng = seeding.generator(settings.seed, seeding.MODEL_BATCHES, epoch)
@@ -430,7 +443,7 @@ def chunk_plan(settings, lengths: np.ndarray) -> tuple[int, int]:
             longest = int(train_lengths[batch].max())
             chunks += math.ceil(longest / settings.sequence_length)
             steps += longest
-    return chunks, steps
+    return chunks, steps, evaluated
 
 
 def model_rates(ws: Workspace, settings, described: dict) -> tuple[float, float, int, torch.nn.Module]:
@@ -463,8 +476,9 @@ def estimate_model(ws: Workspace, argv: list[str], step: str = "model") -> list[
     described = model_described(argv)
     data = rollouts_of(ws, rollout_settings(argv))
     lengths = data.view_lengths
-    chunks, steps = chunk_plan(settings, lengths)
-    per_step, _, activations, model = model_rates(ws, settings, described)
+    chunks, steps, evaluated = chunk_plan(settings, lengths)
+    per_step, predicted, activations, model = model_rates(ws, settings, described)
+    seconds = steps * per_step + evaluated * predicted
     frames = float((lengths + 1).sum())
     held = frames * 4 * (2 * described["z_dim"] + described["action_dim"] + 1)  # mu, logvar, actions, done
     complete = stage_module("model").status(settings).complete
@@ -472,9 +486,10 @@ def estimate_model(ws: Workspace, argv: list[str], step: str = "model") -> list[
                       f"{settings.epoch} epoch(s) x {len(lengths):,} rollouts: {chunks:,} chunks of up to "
                       f"{settings.sequence_length} steps, batches of {settings.batch_size} "
                       f"({settings.model_type}, hidden {settings.hidden_dim})",
-                      0.0 if complete else per_step, steps, steps, disk=training_disk(model),
+                      0.0 if complete else 1.0, seconds, seconds, disk=training_disk(model),
                       memory=int(resident_bytes() + held + activations + training_memory(model)),
-                      basis=f"{1e3 * per_step:.1f} ms per step of a batch on {ws.cores} thread(s)",
+                      basis=f"{1e3 * per_step:.1f} ms per step of a batch on {ws.cores} thread(s), "
+                            f"{1e3 * predicted:.1f} ms held out",
                       complete=complete, counts={"chunks": chunks, "batch_steps": steps})]
 
 
@@ -535,13 +550,17 @@ def dream_rate(ws: Workspace, argv: list[str], settings, described: dict) -> flo
     rng = seeding.generator(settings.seed, seeding.CONTROLLER_X0)
     params = rng.standard_normal((episodes, shape.parameters)).astype(np.float32)
     z0 = rng.standard_normal((episodes, described["z_dim"])).astype(np.float32)
-    steps = min(CALIBRATION_STEPS // 8, settings.dream_max_len)
+    steps = max(1, min(DREAM_STEPS, settings.dream_max_len // 2))
 
-    def generation():  # the done head never ends a calibration's dream
-        rngs = [np.random.default_rng(i) for i in range(episodes)]
-        dream_returns(model, shape, params, z0, steps, settings.temperature, math.inf, rngs)
-    with threads(ws.cores):
-        return timed(generation, least=2) / steps / episodes
+    def generation(length: int) -> Callable[[], None]:  # the done head never ends a calibration's dream
+        def call():
+            rngs = [np.random.default_rng(i) for i in range(episodes)]
+            dream_returns(model, shape, params, z0, length, settings.temperature, math.inf, rngs)
+        return call
+    with threads(ws.cores):  # a step's cost apart from the generation's start (its zeroed state)
+        short, long = (timed(generation(n), least=2) for n in (steps, 2 * steps))
+    per_steps = long - short if long > short else long / 2  # (noise can hide the difference)
+    return per_steps / steps / episodes
 
 
 def generation_caps(settings, generations: int, limit: int) -> np.ndarray:
