@@ -39,19 +39,32 @@ def table_rows(out: str) -> dict[str, list[str]]:
     return {row[0]: row[1:] for row in cells}
 
 
-def test_the_cpu_only_run_passes_every_cpu_check_and_skips_the_cuda_ones(gpu_check):
-    done = subprocess.run([sys.executable, "bench/gpu_check.py", "--cpu_only"], cwd=ROOT, capture_output=True,
-                          text=True, timeout=600)
+def cpu_only_run(gpu_check, checks: list[str]) -> dict[str, list[str]]:
+    """`bench/gpu_check.py --cpu_only --only CHECKS`: its table's rows, every CPU check passed and every
+    CUDA-only one skipped, exit status 0."""
+    done = subprocess.run([sys.executable, "bench/gpu_check.py", "--cpu_only", "--only", *checks], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
     rows = table_rows(done.stdout)
-    assert list(rows) == list(gpu_check.CHECKS), done.stdout + done.stderr
+    assert list(rows) == checks, done.stdout + done.stderr
     for check, (device, result, _seconds, _figure) in rows.items():
         if check in CUDA_ONLY:
             assert result == "skipped (no CUDA)" and device == "cuda", (check, result)
         else:
             assert result == "pass" and device == "cpu", (check, result, done.stderr[-2000:])
-    assert "no-CUDA warnings: 1" in rows["pipeline"][3]  # one line, for the Vision and the Model together
-    assert "test_dnc.py::test_cuda_matches_cpu" in rows["cuda_tests"][3]
     assert done.returncode == 0
+    return rows
+
+
+def test_the_cpu_only_run_passes_its_cpu_checks_and_skips_the_cuda_ones(gpu_check):
+    # The smoke pipeline with --gpu is left to the slow test below: tests/test_run.py runs that pipeline.
+    rows = cpu_only_run(gpu_check, [c for c in gpu_check.CHECKS if c != "pipeline"])
+    assert "test_dnc.py::test_cuda_matches_cpu" in rows["cuda_tests"][3]
+
+
+@pytest.mark.slow
+def test_the_whole_cpu_only_run_passes(gpu_check):
+    rows = cpu_only_run(gpu_check, list(gpu_check.CHECKS))
+    assert "no-CUDA warnings: 1" in rows["pipeline"][3]  # one line, for the Vision and the Model together
 
 
 @pytest.mark.skipif(fast_threads.kernels is None, reason="needs Numba's kernels")
