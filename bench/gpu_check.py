@@ -70,11 +70,12 @@ from envs import game_spec  # noqa: E402
 from worldmodels.control.dream import dream_returns  # noqa: E402
 from worldmodels.control.policy import controller_shape  # noqa: E402
 from worldmodels.core.cli import resolve  # noqa: E402
-from worldmodels.core.devices import NO_CUDA_WARNING, autocast, bf16_supported  # noqa: E402
+from worldmodels.core.devices import NO_CUDA_WARNING, bf16_supported  # noqa: E402
 from worldmodels.core.settings import STAGES, to_dict  # noqa: E402
 from worldmodels.memory import sampler  # noqa: E402
 from worldmodels.memory.mdnrnn import build_model  # noqa: E402
-from worldmodels.vision.vae import ConvVAE, vae_loss  # noqa: E402
+from worldmodels.stages import load_stage  # noqa: E402
+from worldmodels.vision.vae import ConvVAE  # noqa: E402
 
 SEED = 0
 SMOKE_TAG = "smoke/DoomTakeCover"
@@ -288,11 +289,9 @@ def check_cuda_tests(ctx: Context) -> tuple[str, str]:
 
 def incomplete_stages(tag: str, flags: list[str]) -> list[str]:
     """The stages of `tag` (the test stage for each agent) that their records do not say complete."""
-    from worldmodels import run  # the stage scripts, loaded as the runner loads them
-
     missing = []
     for stage in STAGES:
-        module = run.load_stage(stage)
+        module = load_stage(stage)
         for extra in ([], ["--random_agent"]) if stage == "test" else ([],):
             if not module.status(resolve(stage, ["--tag", tag, *flags, *extra])).complete:
                 missing.append(" ".join([stage, *extra]))
@@ -369,9 +368,9 @@ def block_frames(count: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def train_vision(device: torch.device, batches: int, batch: int) -> tuple[list[float], float]:
-    """Train `VISION_TAG`'s ConvVAE as `vision.py` does (channels-last, bf16 autocast where it pays
-    off, a loss read every batch) for `batches` batches after one untimed warm-up batch; returns the
-    losses and the frames per second."""
+    """Train `VISION_TAG`'s ConvVAE with `vision.py`'s own step (channels-last, bf16 autocast where it
+    pays off, a loss read every batch) for `batches` batches after one untimed warm-up batch; returns
+    the losses and the frames per second."""
     settings = resolve("vision", ["--tag", VISION_TAG])
     torch.manual_seed(SEED)
     vae = ConvVAE(settings.z_dim).to(device).to(memory_format=torch.channels_last)
@@ -380,19 +379,14 @@ def train_vision(device: torch.device, batches: int, batch: int) -> tuple[list[f
     rng = np.random.default_rng(SEED)
     frames = block_frames(256, rng)
     use_bf16 = vae.autocast_bf16 and bf16_supported(device)
+    train_step = load_stage("vision").train_step
     losses, start = [], time.perf_counter()
     for i in range(batches + 1):
         if i == 1:
             synchronize(device)
             start = time.perf_counter()
         x = vae.frames_to_tensor(frames[rng.integers(len(frames), size=batch)], device)
-        with autocast(device, use_bf16):
-            reconstruction, mu, logvar = vae(x, generator)
-            loss, _, _ = vae_loss(x, reconstruction, mu, logvar, settings.kl_tolerance, vae.variational)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
+        losses.append(train_step(vae, optimizer, x, generator, settings.kl_tolerance, use_bf16)[0])
     synchronize(device)
     return losses, batches * batch / max(time.perf_counter() - start, 1e-9)
 

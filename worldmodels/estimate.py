@@ -109,13 +109,16 @@ class Estimate:
     memory: int  # peak resident bytes, over all its processes
     basis: str  # the calibrated rate it rests on
     complete: bool = False  # complete already: nothing to do
-    open_ended: str = ""  # a controller that runs until a target: what one more generation costs
+    open_ended: bool = False  # a controller that runs until a target: what one more generation costs
     counts: dict = field(default_factory=dict)  # the exact work: rollouts, batches, chunks, episodes
 
 
 def projected(step, folder, work, per_unit: float, low_units: float, high_units: float, workers: int = 1,
               **rest) -> Estimate:
-    """An estimate of `low_units` to `high_units` of work at `per_unit` seconds each, on `workers`."""
+    """An estimate of `low_units` to `high_units` of work at `per_unit` seconds each, on `workers`; a
+    step already complete (`complete=True`) costs nothing."""
+    if rest.get("complete"):
+        per_unit = 0.0
     low, high = per_unit * low_units / workers, per_unit * high_units / workers
     return Estimate(step, folder, work, (low + high) / 2, low, high, **rest)
 
@@ -189,13 +192,9 @@ def parameter_bytes(module: torch.nn.Module) -> int:
     return sum(p.numel() * p.element_size() for p in module.parameters())
 
 
-def training_disk(module: torch.nn.Module) -> int:
-    """A trained module's file and its snapshot (weights, Adam's two moments)."""
-    return 4 * parameter_bytes(module)
-
-
-def training_memory(module: torch.nn.Module) -> int:
-    """Weights, gradients and Adam's two moments."""
+def training_bytes(module: torch.nn.Module) -> int:
+    """Four copies of a trained module's weights: on disk its file and its snapshot (the weights and
+    Adam's two moments); in memory the weights, their gradients and Adam's two moments."""
     return 4 * parameter_bytes(module)
 
 
@@ -251,8 +250,10 @@ def key_of(settings, **more) -> str:
     return json.dumps(identity(settings) | more, sort_keys=True, default=str)
 
 
-def stage_module(stage: str):
-    return load_stage(stage)
+def episode_cap(game: str, steps: int | None = None) -> int:
+    """A real episode's cap: `--max_episode_steps` when given, else the game's (Pommerman's time-out)."""
+    spec = game_spec(game)
+    return steps or (spec.max_episode_steps if spec.pixels else GAME_STEPS)
 
 
 def folder_of(settings, stage: str) -> str:
@@ -262,7 +263,7 @@ def folder_of(settings, stage: str) -> str:
 # ---------------------------------------------------------------------------------- 1. the rollouts
 
 def rollout_settings(tag_argv: list[str]):
-    return stage_module("random_rollouts").fill_game_defaults(resolve("random_rollouts", tag_argv))
+    return load_stage("random_rollouts").fill_game_defaults(resolve("random_rollouts", tag_argv))
 
 
 def measure_rollouts(ws: Workspace, settings) -> Rollouts:
@@ -272,7 +273,7 @@ def measure_rollouts(ws: Workspace, settings) -> Rollouts:
     collect = collect_rollout if pixels else collect_game
     folder = ws.folder / f"rollouts-{len(ws.cache)}"
     folder.mkdir()
-    make_jobs = stage_module("random_rollouts").make_jobs
+    make_jobs = load_stage("random_rollouts").make_jobs
 
     def job(rollout_id: int, cap: int):
         one = dataclasses.replace(settings, max_episode_steps=cap, offset=rollout_id, num_rollouts=1)
@@ -304,7 +305,7 @@ def rollouts_of(ws: Workspace, settings) -> Rollouts:
 
     def make():
         measured = ws.once(("calibrated", key_of(settings)), lambda: measure_rollouts(ws, settings))
-        if stage_module("random_rollouts").status(settings).complete:
+        if load_stage("random_rollouts").status(settings).complete:
             ids = rollout_ids(folder)
             views = 1 if game_spec(settings.game).pixels else AGENTS_PER_GAME
             files = np.array([frame_count(rollout_path(folder, i)) - 1 for i in ids], float)
@@ -322,10 +323,10 @@ def estimate_rollouts(ws: Workspace, argv: list[str]) -> list[Estimate]:
     frames = float((data.view_lengths + 1).sum())
     workers = min(ws.cores, settings.num_rollouts)
     unit = "rollouts" if views == 1 else f"games ({views} rollouts each)"
-    complete = stage_module("random_rollouts").status(settings).complete
+    complete = load_stage("random_rollouts").status(settings).complete
     estimate = projected("random_rollouts", folder_of(settings, "random_rollouts"),
                          f"{settings.num_rollouts:,} {unit} x {data.lengths.mean():,.0f} steps = {frames:,.0f} frames",
-                         0.0 if complete else 1.0, *[data.cost.seconds(len(data.lengths), data.lengths.sum())] * 2,
+                         1.0, *[data.cost.seconds(len(data.lengths), data.lengths.sum())] * 2,
                          workers, disk=int(frames * data.bytes_per_frame), memory=workers * resident_bytes(),
                          basis=f"{data.cost}; {data.bytes_per_frame:,.0f} bytes per frame", complete=complete,
                          counts={"rollouts": settings.num_rollouts})
@@ -334,13 +335,9 @@ def estimate_rollouts(ws: Workspace, argv: list[str]) -> list[Estimate]:
 
 # ------------------------------------------------------------------------------------ 2. the Vision
 
-def vision_rollouts(ws: Workspace, argv: list[str]) -> Rollouts:
-    return rollouts_of(ws, rollout_settings(argv))
-
-
 def estimate_vision(ws: Workspace, argv: list[str]) -> list[Estimate]:
     settings = resolve("vision", argv)
-    data = vision_rollouts(ws, argv)
+    data = rollouts_of(ws, rollout_settings(argv))
     lengths = data.view_lengths
     train = lengths[:settings.train_rollouts] if settings.train_rollouts else lengths
     if data.on_disk:
@@ -356,18 +353,18 @@ def estimate_vision(ws: Workspace, argv: list[str]) -> list[Estimate]:
     per_batch, per_frame = per_batch + settings.batch_size * per_read, per_frame + per_read
     chunk_frames = int(np.sort(lengths + 1)[::-1][:settings.chunk_rollouts].sum())
     held = 2 * chunk_frames * frame_bytes  # a chunk of frames and the next one, prefetched
-    status = stage_module("vision").status(settings)
+    status = load_stage("vision").status(settings)
     folder = folder_of(settings, "vision")
     trained = [
         projected("vision", folder, f"{settings.epoch} epoch(s) x {len(train):,} rollouts: {batches:,} batches of "
-                  f"{settings.batch_size}", 0.0 if status.complete else per_batch, batches, batches,
-                  disk=training_disk(vae), memory=resident_bytes() + held + activations + training_memory(vae),
+                  f"{settings.batch_size}", per_batch, batches, batches,
+                  disk=training_bytes(vae), memory=resident_bytes() + held + activations + training_bytes(vae),
                   basis=f"{per_batch:.3f} s per batch on {ws.cores} thread(s), its frames read"
                         + (" with bf16" if use_bf16 else ""), complete=status.complete, counts={"batches": batches}),
     ]
     total = float((lengths + 1).sum())
     trained.append(projected("vision: latents", folder, f"{total:,.0f} frames encoded",
-                             0.0 if status.complete else per_frame, total, total, min(ws.cores, len(lengths)),
+                             per_frame, total, total, min(ws.cores, len(lengths)),
                              disk=int(total * latent_bytes), memory=ws.cores * resident_bytes(),
                              basis=f"{1e6 * per_frame:.0f} us per frame read and encoded on one core",
                              complete=status.complete,
@@ -391,7 +388,7 @@ def vision_rates(ws: Workspace, settings, frames_path: str) -> tuple:
         generator = torch.Generator().manual_seed(settings.seed)
         batch = frames[np.arange(settings.batch_size) % len(frames)]
         x = vae.frames_to_tensor(batch, device)
-        train_step = stage_module("vision").train_step
+        train_step = load_stage("vision").train_step
         with threads(ws.cores):
             per_batch = timed(lambda: train_step(vae, optimizer, x, generator, settings.kl_tolerance, use_bf16))
             with count_saved(exclude=list(vae.parameters())) as saved:
@@ -430,7 +427,7 @@ def chunk_plan(settings, lengths: np.ndarray) -> tuple[int, int, int]:
     """The training's (chunks, batch-steps) over every epoch, and the held-out evaluations' batch-steps:
     the batches `model.py` makes (its held-out split and seeded batch plan; held-out rollouts sorted
     by length), each training batch cut into --sequence_length chunks."""
-    model = stage_module("model")
+    model = load_stage("model")
     train, held = model.split(list(range(len(lengths))), settings.validation_fraction, settings.seed)
     train_lengths = lengths[train].astype(int)
     held_out = np.sort(lengths[held].astype(int))
@@ -460,7 +457,7 @@ def model_rates(ws: Workspace, settings, described: dict) -> tuple[float, float,
         z = torch.as_tensor(rng.standard_normal((S + 1, B, described["z_dim"]), np.float32))
         a = torch.as_tensor(rng.random((S, B, described["action_dim"]), np.float32))
         done, mask = torch.zeros(S, B, dtype=torch.bool), torch.ones(S, B, dtype=torch.bool)
-        train_chunk = stage_module("model").train_chunk
+        train_chunk = load_stage("model").train_chunk
         with threads(ws.cores):
             trained = timed(lambda: train_chunk(model, optimizer, z, a, done, mask, None, settings)) / S
             with torch.no_grad():
@@ -481,13 +478,13 @@ def estimate_model(ws: Workspace, argv: list[str], step: str = "model") -> list[
     seconds = steps * per_step + evaluated * predicted
     frames = float((lengths + 1).sum())
     held = frames * 4 * (2 * described["z_dim"] + described["action_dim"] + 1)  # mu, logvar, actions, done
-    complete = stage_module("model").status(settings).complete
+    complete = load_stage("model").status(settings).complete
     return [projected(step, folder_of(settings, "model"),
                       f"{settings.epoch} epoch(s) x {len(lengths):,} rollouts: {chunks:,} chunks of up to "
                       f"{settings.sequence_length} steps, batches of {settings.batch_size} "
                       f"({settings.model_type}, hidden {settings.hidden_dim})",
-                      0.0 if complete else 1.0, seconds, seconds, disk=training_disk(model),
-                      memory=int(resident_bytes() + held + activations + training_memory(model)),
+                      1.0, seconds, seconds, disk=training_bytes(model),
+                      memory=int(resident_bytes() + held + activations + training_bytes(model)),
                       basis=f"{1e3 * per_step:.1f} ms per step of a batch on {ws.cores} thread(s), "
                             f"{1e3 * predicted:.1f} ms held out",
                       complete=complete, counts={"chunks": chunks, "batch_steps": steps})]
@@ -533,7 +530,7 @@ def episode_rate(ws: Workspace, argv: list[str], settings) -> EpisodeCost:
                 result = team.run_team_game(team.TeamJob(vision_path, model_path, shape, pair.astype(np.float32),
                                                          setup, "simple", None, cap, GAME_STEPS))
                 return result.seconds, result.steps
-        cost = episode_cost(play, spec.max_episode_steps if spec.pixels else GAME_STEPS)
+        cost = episode_cost(play, episode_cap(settings.game))
         forget_worker(str(ws.folder))  # an idle ViZDoom engine slows what this process times next
         return cost
     key = (key_of(settings), key_of(resolve("vision", argv)), key_of(resolve("model", argv)))
@@ -575,9 +572,8 @@ def generation_caps(settings, generations: int, limit: int) -> np.ndarray:
 def estimate_controller(ws: Workspace, argv: list[str]) -> list[Estimate]:
     settings = resolve("controller", argv)
     described = model_described(argv)
-    spec = game_spec(settings.game)
     random_length = float(rollouts_of(ws, rollout_settings(argv)).lengths.mean())
-    real_cap = settings.max_episode_steps or (spec.max_episode_steps if spec.pixels else GAME_STEPS)
+    real_cap = episode_cap(settings.game, settings.max_episode_steps)
     limit = settings.dream_max_len if settings.in_dream else real_cap
     open_ended = settings.generations is None
     generations = 1 if open_ended else settings.generations
@@ -587,7 +583,7 @@ def estimate_controller(ws: Workspace, argv: list[str]) -> list[Estimate]:
     said = (f"each generation (it runs until a mean reward of {settings.target_cumulative_reward:g})" if open_ended
             else f"{generations} generations")
     population = settings.lambda_ * settings.trials
-    complete = stage_module("controller").status(settings).complete
+    complete = load_stage("controller").status(settings).complete
     folder = folder_of(settings, "controller")
     real = episode_rate(ws, argv, settings)
     real_length = min(random_length, real_cap)
@@ -599,11 +595,11 @@ def estimate_controller(ws: Workspace, argv: list[str]) -> list[Estimate]:
         state_bytes = sum(t.nbytes for t in build_model(described).initial_state(population))
         estimates.append(projected(
             "controller", folder, f"{said} x {settings.lambda_} x {settings.trials} dreamed episodes of up to "
-            f"{caps.max():,.0f} steps", 0.0 if complete else per, population * low, population * high,
+            f"{caps.max():,.0f} steps", per, population * low, population * high,
             disk=0, memory=resident_bytes() + 2 * state_bytes,
             basis=f"{1e6 * per:.0f} us per dreamed episode-step, batch of {population} on {ws.cores} thread(s)",
             complete=complete, counts={"generations": generations, "episodes": generations * population},
-            open_ended="controller" if open_ended else ""))
+            open_ended=open_ended))
         policies = len(importlib.import_module("worldmodels.dream_check").policy_names(settings.game))
         checks = evals + settings.dream_check * policies
         check_low, check_high = (real.seconds(checks, checks * n) for n in (real_length, real_cap))
@@ -617,10 +613,10 @@ def estimate_controller(ws: Workspace, argv: list[str]) -> list[Estimate]:
     if checks:
         estimates.append(projected(
             "controller: real episodes" if settings.in_dream else "controller", folder, what,
-            0.0 if complete else 1.0, check_low, check_high, ws.cores,
+            1.0, check_low, check_high, ws.cores,
             disk=0, memory=ws.cores * resident_bytes(), basis=str(real),
             complete=complete, counts={"episodes": checks},
-            open_ended="controller" if open_ended and not settings.in_dream else ""))
+            open_ended=open_ended and not settings.in_dream))
     return estimates
 
 
@@ -629,10 +625,10 @@ def estimate_controller(ws: Workspace, argv: list[str]) -> list[Estimate]:
 def estimate_test(ws: Workspace, argv: list[str]) -> list[Estimate]:
     settings = resolve("test", argv)
     spec = game_spec(settings.game)
-    cap = settings.max_episode_steps or (spec.max_episode_steps if spec.pixels else GAME_STEPS)
+    cap = episode_cap(settings.game, settings.max_episode_steps)
     random_length = min(float(rollouts_of(ws, rollout_settings(argv)).lengths.mean()), cap)
     real = episode_rate(ws, argv, resolve("controller", argv))
-    module = stage_module("test")
+    module = load_stage("test")
     runs = [(settings, "trained agent", (random_length, cap)), (dataclasses.replace(settings, random_agent=True),
                                                                  "random agent", (random_length, random_length))]
     if not spec.pixels:
@@ -642,7 +638,7 @@ def estimate_test(ws: Workspace, argv: list[str]) -> list[Estimate]:
         complete = module.status(run).complete
         estimates.append(projected(
             f"test: {label}", folder_of(settings, "test"), f"{settings.rollouts} episodes of {short:,.0f} to "
-            f"{long:,.0f} steps", 0.0 if complete else 1.0, real.seconds(settings.rollouts, settings.rollouts * short),
+            f"{long:,.0f} steps", 1.0, real.seconds(settings.rollouts, settings.rollouts * short),
             real.seconds(settings.rollouts, settings.rollouts * long), min(ws.cores, settings.rollouts), disk=0,
             memory=ws.cores * resident_bytes(), basis=str(real), complete=complete,
             counts={"episodes": settings.rollouts}))
@@ -655,7 +651,7 @@ def estimate_evaluation(ws: Workspace, tag: str, name: str, step_flags: list[str
     """An evaluation's own work: fresh random games, then the Models' predictions or the Visions'
     reconstructions of every frame; the other tags' stages it reads are estimated as their own steps."""
     module = importlib.import_module(f"worldmodels.{name}")
-    taken, _ = stage_module_flags(module, flags)
+    taken, _ = flags_taken(module.FLAGS, flags)
     argv = ["--tag", tag, *step_flags, *taken]
     own = ["--tag", tag, *flags]
     folder = f"{resolve('random_rollouts', own).game}/{tags.folder_name(tag)}/test"
@@ -675,20 +671,15 @@ def estimate_evaluation(ws: Workspace, tag: str, name: str, step_flags: list[str
         work, basis = f"{games} fresh games, {frames:,.0f} frames predicted by both Models", "the Models' forward steps"
     else:
         compared = [resolve("vision", ["--tag", t, *flags]) for t in [tag, *module.parse(argv)[0].compare]]
-        per_step = 0.0
+        per_step, frames_in = 0.0, load_frames(data.paths[0])[:256]
         for vision_settings in compared:
             vae = build_vision(to_dict(vision_settings))
-            frames_in = load_frames(data.paths[0])[:256]
             with threads(1):
                 per_step += 2 * timed(lambda v=vae, f=frames_in: encode_frames(v, f)) / len(frames_in)  # and decode
         work, basis = f"{games} fresh games, {frames:,.0f} frames reconstructed", "the Visions' encoding"
     seconds = play + per_step * frames
     return [Estimate(name, folder, work, seconds, seconds, seconds, 0, resident_bytes(),
                      f"random games: {data.cost}; then {basis}")]
-
-
-def stage_module_flags(module, flags: list[str]) -> tuple[list[str], list[str]]:
-    return flags_taken(module.FLAGS, flags)
 
 
 # ------------------------------------------------------------------------------------ the pipeline
@@ -706,7 +697,7 @@ def estimate_pipeline(tag: str, flags: list[str], workspace: Workspace | None = 
     output folder, in the order the runner takes them. A `workspace` given is kept open (its
     calibrations serve the next tags too); else one is made and removed."""
     ws = workspace or Workspace(resolve("random_rollouts", ["--tag", tag, *flags]).cores)
-    seen: set[str] = set()
+    seen: set[tuple[str, str]] = set()
     out: list[Estimate] = []
 
     def add(rows: list[Estimate]) -> None:
@@ -720,7 +711,7 @@ def estimate_pipeline(tag: str, flags: list[str], workspace: Workspace | None = 
                 add(estimate_stage(ws, tag, name, flags))
                 continue
             module = importlib.import_module(f"worldmodels.{name}")
-            taken, _ = stage_module_flags(module, flags)
+            taken, _ = flags_taken(module.FLAGS, flags)
             for other, stage in module.needs(["--tag", tag, *step_flags, *taken]):
                 upstream = [n for n, *_ in tags.pipeline(other) if n in STAGES]
                 for before in upstream[:upstream.index(stage) + 1]:

@@ -159,8 +159,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if "--estimate" in args.flags:
         flags = [f for f in args.flags if f != "--estimate"]
-        tags.pipeline(args.tag)  # an unknown tag fails here, before any calibration
-        check_pipeline(args.tag, flags)
+        check_pipeline(args.tag, flags)  # an unknown tag or a bad value fails here, before any calibration
         estimate.print_estimate(args.tag, flags)
         return
     run(args.tag, args.flags)
