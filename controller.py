@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from envs import game_spec, make_env
 from worldmodels import dream_check
-from worldmodels.control.agent import EpisodeJob, play_episode, run_episode
+from worldmodels.control.agent import EpisodeJob, play_episode, run_jobs
 from worldmodels.control.cmaes import CMAES
 from worldmodels.control.curriculum import Curriculum
 from worldmodels.control.dream import dream_returns, first_latents
@@ -96,7 +96,7 @@ def real_fitness(settings, executor, shape, paths, candidates, generation, cap) 
     seeds = [seeding.int_seed(settings.seed, seeding.CONTROLLER_TRIALS, generation, t) for t in range(settings.trials)]
     jobs = real_jobs(settings, shape, paths, candidates, seeds, cap)
     rewards = np.zeros(len(jobs))
-    for index, result in executor.map_unordered(run_episode, jobs):
+    for index, result in run_jobs(executor, jobs):  # a candidate's trials in lockstep
         rewards[index] = result.reward
     return rewards.reshape(len(candidates), settings.trials).mean(1)
 
@@ -106,7 +106,7 @@ def evaluate_mean(settings, executor, shape, paths, mean, generation) -> tuple[f
     seeds = [seeding.int_seed(settings.seed, seeding.CONTROLLER_EVAL, generation, i)
              for i in range(settings.eval_rollouts)]
     jobs = real_jobs(settings, shape, paths, mean[None], seeds, settings.max_episode_steps)
-    rewards = np.array([r.reward for _, r in executor.map_unordered(run_episode, jobs)])
+    rewards = np.array([r.reward for _, r in run_jobs(executor, jobs)])
     return float(rewards.mean()), float(rewards.std())
 
 

@@ -28,7 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from envs import game_spec
-from worldmodels.control.agent import EpisodeJob, run_episode
+from worldmodels.control.agent import EpisodeJob, lockstep_tasks, run_jobs
 from worldmodels.control.policy import ControllerShape, controller_shape
 from worldmodels.core import seeding, tags
 from worldmodels.core.artefacts import Field, load_npz, save_npz
@@ -151,8 +151,8 @@ def test_agent(settings: TestSettings) -> dict:
                        settings.max_episode_steps, record=i < settings.record) for i in range(settings.rollouts)]
     results = {}
     label = "random agent" if settings.random_agent else "trained agent"
-    with make_executor(settings.cores, len(jobs)) as executor:
-        for i, result in tqdm(executor.map_unordered(run_episode, jobs), total=len(jobs), unit="episode",
+    with make_executor(settings.cores, lockstep_tasks(len(jobs))) as executor:
+        for i, result in tqdm(run_jobs(executor, jobs), total=len(jobs), unit="episode",
                               desc=f"{STAGE} ({label})", dynamic_ncols=True):
             results[i] = result
             if result.frames is not None:

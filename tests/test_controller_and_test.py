@@ -22,6 +22,7 @@ from worldmodels.control.policy import act, controller_features, controller_outp
 from worldmodels.core.artefacts import load_npz
 from worldmodels.core.errors import UserError
 from worldmodels.memory.mdnrnn import MDNRNN
+from worldmodels.vision.vae import frames_to_tensor
 
 # --------------------------------------------------------------------------------- the controller
 
@@ -95,6 +96,76 @@ def test_the_batched_dream_equals_episodes_dreamed_one_at_a_time(model_type, com
         assert np.array_equal(batched, np.array(alone, np.float32))
         lengths.add(len(set(batched.tolist())))
     assert max(lengths) > 1  # for some bias the episodes really ended at different steps
+
+
+# --------------------------------------------------------------------------- real episodes in lockstep
+
+def play_alone(env, vae, model, shape, params, seed, record):
+    """One episode at a batch of one, step by step: the reference for the lockstep batches."""
+    frame, _ = env.reset(seed=seed)
+    frames, state, total, steps = [frame], model.initial_state(1), 0.0, 0
+    weights = torch.as_tensor(params, dtype=torch.float32)[None]
+    with torch.no_grad():
+        while True:
+            z, _ = vae.encode(frames_to_tensor(frame[None]).contiguous())
+            action = act(shape, weights, controller_features(shape, z, state))
+            _, state = model.step(z, action, state)
+            frame, reward, terminated, truncated, _ = env.step(action[0].numpy())
+            total, steps = total + reward, steps + 1
+            frames.append(frame)
+            if terminated or truncated:
+                return total, steps, np.stack(frames) if record else None
+
+
+@pytest.mark.parametrize("model_type", ["lstm", "dnc"])
+def test_episodes_in_lockstep_equal_each_episode_played_alone(model_type):
+    """`play_episodes`: five Take Cover episodes (their own controllers and seeds) stepping together,
+    the finished ones leaving the batch, score what each scores alone, and the recorded one keeps
+    its frames."""
+    from envs import make_env
+    from worldmodels.control.agent import play_episodes
+    from worldmodels.vision.vae import ConvVAE
+
+    torch.manual_seed(0)
+    vae = ConvVAE(8).eval()
+    model = MDNRNN(8, 2, 16, 3, model_type=model_type, predict_done=True, memory_slots=6, memory_width=4,
+                   read_heads=2).eval()
+    shape = controller_shape("DoomTakeCover", 2, None, 8, 16, 2)
+    params = np.random.default_rng(0).standard_normal((5, shape.parameters)).astype(np.float32)
+    seeds, record = [11, 12, 13, 14, 15], [False, True, False, False, False]
+    envs = [make_env("DoomTakeCover", 64, 300) for _ in seeds]
+    try:
+        results = play_episodes(envs, vae, model, shape, params, seeds, record)
+        alone = [play_alone(envs[0], vae, model, shape, params[k], seeds[k], record[k]) for k in range(5)]
+    finally:
+        for env in envs:
+            env.close()
+    assert [(r.reward, r.steps) for r in results] == [(reward, steps) for reward, steps, _ in alone]
+    assert len({r.steps for r in results}) > 1  # they ended at different steps: rows left the batch
+    assert np.array_equal(results[1].frames, alone[1][2]) and results[0].frames is None
+    assert all(r.seconds > 0 for r in results)
+
+
+def test_run_jobs_batches_by_order_alone_and_returns_each_episode_once():
+    """`run_jobs`: consecutive episodes in batches of `lockstep` whatever the executor, each result
+    under its episode's index, in whatever order the batches finish."""
+    from worldmodels.control import agent
+
+    class Backwards:  # finishes the last batch first
+        def __init__(self):
+            self.tasks = []
+
+        def map_unordered(self, fn, tasks):
+            self.tasks = list(tasks)
+            for b in reversed(range(len(self.tasks))):
+                yield b, [agent.EpisodeResult(float(job.env_seed), 1, 0.0) for job in self.tasks[b]]
+
+    jobs = [agent.EpisodeJob("v", "m", None, np.zeros(1, np.float32), 100 + i, None) for i in range(7)]
+    executor = Backwards()
+    got = dict(agent.run_jobs(executor, jobs, lockstep=3))
+    assert [[job.env_seed for job in batch] for batch in executor.tasks] == [[100, 101, 102], [103, 104, 105], [106]]
+    assert sorted(got) == list(range(7)) and all(got[i].reward == 100 + i for i in range(7))
+    assert agent.lockstep_tasks(7, 3) == 3 and agent.lockstep_tasks(6, 3) == 2
 
 
 # ------------------------------------------------------------------------------- the smoke stages

@@ -585,7 +585,8 @@ def assert_same_up_to_the_builds_rounding(got, want):
 @pytest.mark.parametrize("kw", [dict(), dict(sparse_k=3)])
 def test_kernels_on_two_threads_give_the_values_of_one_thread(kw, mode, monkeypatch):
     """Every kernel on two threads, split across the pool's Python threads or run by the
-    `parallel=True` builds on Numba's threads: each sample's arithmetic is the same compiled code,
+    `parallel=True` builds on Numba's threads (and, in Numba's mode, the kernels without a parallel
+    build split across the pool): each sample's arithmetic is the same compiled code,
     whichever thread runs it, so the outputs and gradients equal bit for bit those of the same
     builds on one thread (the serial run for the pool, which runs the serial builds; the parallel
     builds on one of Numba's threads for Numba). The parallel builds also give the serial run's
@@ -604,10 +605,10 @@ def test_kernels_on_two_threads_give_the_values_of_one_thread(kw, mode, monkeypa
         serial = run()
         monkeypatch.setattr(fast_threads, "KERNEL_THREADS", mode)
         ran = []
+        monkeypatch.setattr(fast_threads, "SPLIT_MIN_ELEMENTS", dict.fromkeys(fast_threads.kernels.KERNELS, 0))
+        monkeypatch.setattr(fast_threads, "_POOL", None)
+        monkeypatch.setattr(fast_threads, "_POOL_SIZE", 0)
         if mode == "pool":
-            monkeypatch.setattr(fast_threads, "SPLIT_MIN_ELEMENTS", dict.fromkeys(fast_threads.kernels.KERNELS, 0))
-            monkeypatch.setattr(fast_threads, "_POOL", None)
-            monkeypatch.setattr(fast_threads, "_POOL_SIZE", 0)
             threaded = run()
         else:
             parallel = fast_threads.kernels.run_parallel
@@ -622,7 +623,8 @@ def test_kernels_on_two_threads_give_the_values_of_one_thread(kw, mode, monkeypa
         assert fast_threads._POOL is not None  # the pool did run parts
         for a, b in zip(threaded, serial, strict=True):
             assert torch.equal(a, b)
-    else:  # every parallel build the model calls ran
+    else:  # every parallel build the model calls ran, and the pool took the others' parts
+        assert fast_threads._POOL is not None
         link = ["sparse_mix_forward", "sparse_mix_backward"] if kw else ["link_forward", "link_backward"]
         called = {"content_similarity", "erase_write_forward", "erase_write_backward", *link}
         assert set(ran) == called & set(fast_threads.kernels.PARALLEL) and ran

@@ -1,12 +1,14 @@
 """The toy tasks (thesis appendix A.3): their data, the command line, snapshots and resuming."""
 
 import csv
+import json
 
 import numpy as np
 import pytest
 import torch
 
 from dnc import tasks
+from worldmodels.core.errors import UserError
 
 TINY = ["--hidden_size", "8", "--memory_slots", "5", "--memory_width", "4", "--read_heads", "1",
         "--batch_size", "3", "--max_length", "3", "--log_interval", "5"]
@@ -131,6 +133,30 @@ def test_generalise_over_seeds_writes_each_seed_and_their_band(tmp_path, capsys)
     assert {p: p.stat().st_mtime_ns for p in root.rglob("snapshot.npz")} == snapshots
     assert tasks.main(["addition", "--seeds", "0", "--data_dir", str(tmp_path)] + TINY) == 2
     assert "--seeds is for --generalise" in capsys.readouterr().err
+
+    # the comparison over seeds (python -m worldmodels.generalisation), against Welch's test by hand
+    from worldmodels import generalisation
+    from worldmodels.core.stats import student_t_quantile
+
+    report = generalisation.main([str(root)])
+    assert report["seeds"] == [0, 1] and report["trained_max_length"] == 3 and report["highlight"] == [3, 6]
+    for i, row in enumerate(report["rows"]):
+        d, lo = ([float(per_seed[seed][i][f"{m}_error"]) for seed in (0, 1)] for m in ("dnc", "lstm"))
+        assert row["length"] == i + 2 and row["trained"] == (i + 2 <= 3)
+        assert row["dnc"]["estimate"] == pytest.approx(np.mean(d), rel=1e-5)
+        va, vb = np.var(d, ddof=1) / 2, np.var(lo, ddof=1) / 2
+        dof = (va + vb) ** 2 / (va ** 2 + vb ** 2)
+        half = student_t_quantile(0.975, dof) * np.sqrt(va + vb)
+        w = row["difference"]
+        assert w["difference"] == pytest.approx(np.mean(d) - np.mean(lo), rel=1e-5)
+        assert (w["low"], w["high"]) == pytest.approx((w["difference"] - half, w["difference"] + half), rel=1e-4)
+    assert (root / "generalise_report.md").read_text().count("(trained)") == 2
+    assert json.loads((root / "generalise_report.json").read_text())["seeds"] == [0, 1]
+    (root / "seed0" / "dnc" / "settings.json").unlink()
+    with pytest.raises(UserError, match="seed0/dnc/settings.json: cannot read the trained max_length"):
+        generalisation.main([str(root)])
+    with pytest.raises(UserError, match="generalise_seeds.csv: not found; run python -m dnc.tasks"):
+        generalisation.main([str(tmp_path)])
 
 
 @pytest.mark.slow

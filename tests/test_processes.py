@@ -266,14 +266,14 @@ def test_an_episode_whose_engine_crashes_is_replayed_once_with_a_fresh_engine(mo
         def close(self):
             closed.append(self)
 
-    def play(env, vae, model, shape, params, seed, record, fail=frozenset({1})):
-        played.append(env)
+    def play(envs, vae, model, shape, params, seeds, record, fail=frozenset({1})):
+        played.extend(envs)
         if len(played) in fail:
             raise EngineCrash("ViZDoom's engine crashed (test)")
-        return agent.EpisodeResult(7.0, 3, 0.0)
+        return [agent.EpisodeResult(7.0, 3, 0.0)] * len(envs)
 
     monkeypatch.setattr(agent, "_WORKER", {})
-    monkeypatch.setattr(agent, "play_episode", play)
+    monkeypatch.setattr(agent, "play_episodes", play)
     monkeypatch.setattr(agent, "closed_at_exit", lambda build: built.append(Env()) or built[-1])
     monkeypatch.setattr(agent, "load_vision", lambda path: (None, {}))
     monkeypatch.setattr(agent, "load_model", lambda path: (None, {}))
@@ -281,6 +281,6 @@ def test_an_episode_whose_engine_crashes_is_replayed_once_with_a_fresh_engine(mo
                            5, None)
     assert agent.run_episode(job).reward == 7.0
     assert len(built) == 2 and closed == [built[0]] and played == built  # the replay ran on a fresh engine
-    monkeypatch.setattr(agent, "play_episode", lambda *args: play(*args, fail=frozenset(range(10))))
+    monkeypatch.setattr(agent, "play_episodes", lambda *args: play(*args, fail=frozenset(range(10))))
     with pytest.raises(UserError, match=r"^episode of seed 5: ViZDoom's engine crashed \(test\), again after a retry"):
         agent.run_episode(job)

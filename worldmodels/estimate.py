@@ -10,8 +10,9 @@ under `--data_dir`:
     vision           Adam steps of the Vision on those frames (`vision.train_step`) and the encoding
                      of latents (`encode_frames`)
     model            truncated-backprop chunks of the MDN-RNN at its sizes (`model.train_chunk`)
-    controller       dream steps of the whole population (`dream_returns`), or real episodes
-                     (`run_episode`, Pommerman `run_team_game`) with a Vision and Model of the tag's sizes
+    controller       dream steps of the whole population (`dream_returns`), or real episodes in
+                     lockstep batches (`run_episodes`; Pommerman `run_team_game`) with a Vision and
+                     Model of the tag's sizes
     test             real episodes, as the controller's
     evaluations      fresh random games and the Models' predictions (dnc-vs-lstm), or the Visions'
                      reconstructions (state reconstruction)
@@ -54,7 +55,7 @@ from dnc.fast.perf import count_saved
 from envs import game_spec
 from envs.pommerman.constants import NUM_ACTIONS
 from envs.pommerman.frame import FRAME_SIZE
-from worldmodels.control.agent import EpisodeJob, forget_worker, run_episode
+from worldmodels.control.agent import LOCKSTEP, EpisodeJob, forget_worker, run_episodes
 from worldmodels.control.dream import dream_returns
 from worldmodels.control.policy import controller_shape
 from worldmodels.core import seeding, tags
@@ -507,8 +508,8 @@ def agent_files(ws: Workspace, argv: list[str]) -> tuple[str, str, dict]:
 
 
 def episode_rate(ws: Workspace, argv: list[str], settings) -> EpisodeCost:
-    """What a real episode (environment, Vision, Model, controller) costs on one core; Pommerman's: a game
-    of the pair against SimpleAgents."""
+    """What a real episode (environment, Vision, Model, controller) costs on one core, played in a
+    lockstep batch as the stages play them; Pommerman's: a game of the pair against SimpleAgents."""
     def make():
         vision_path, model_path, described = agent_files(ws, argv)
         spec = game_spec(settings.game)
@@ -517,9 +518,10 @@ def episode_rate(ws: Workspace, argv: list[str], settings) -> EpisodeCost:
                                      described["z_dim"], described["hidden_dim"], described["action_dim"])
             params = seeding.generator(settings.seed, seeding.CONTROLLER_X0).standard_normal(shape.parameters)
 
-            def play(seed: int, cap: int) -> tuple[float, int]:
-                result = run_episode(EpisodeJob(vision_path, model_path, shape, params.astype(np.float32), seed, cap))
-                return result.seconds, result.steps
+            def play(index: int, cap: int) -> tuple[float, int]:  # a lockstep batch, as the stages play
+                results = run_episodes([EpisodeJob(vision_path, model_path, shape, params.astype(np.float32),
+                                                   index * LOCKSTEP + k, cap) for k in range(LOCKSTEP)])
+                return sum(r.seconds for r in results) / LOCKSTEP, round(np.mean([r.steps for r in results]))
         else:
             shape = team.team_shape(settings.weights_type, settings.controller_inputs, described["z_dim"],
                                     described["hidden_dim"])

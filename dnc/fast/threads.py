@@ -25,7 +25,9 @@ KERNEL_THREADS = "auto"
 """How a kernel call with a batch of two or more uses `torch.get_num_threads()` threads:
 
 * `"numba"`: the kernels of `kernels.PARALLEL` run their `parallel=True` builds on Numba's
-  threads, the batch shared among them (the other kernels, which are small, run serially);
+  threads, the batch shared among them; the kernels without a parallel build split on the pool
+  as in `"pool"` (the link's forward and the usage and allocation at large batches: the dream's
+  and the Model's biggest serial calls), and the others, which are small, run serially;
 * `"pool"`: from `SPLIT_MIN_ELEMENTS` on, the batch is split into contiguous parts, the first run
   on the calling thread and the others on a pool of Python threads (the kernels release the GIL);
 * `"serial"`: one thread;
@@ -41,15 +43,17 @@ the command). A child forked after Numba's OpenMP threads started uses the pool:
 not survive a fork."""
 
 SPLIT_MIN_ELEMENTS = {
-    "link_forward": 1 << 20, "link_backward": 1 << 20,
+    "link_forward": 1 << 20, "link_backward": 1 << 20, "usage_allocation_forward": 1 << 16,
     "sparse_mix_forward": 1 << 18, "sparse_mix_backward": 1 << 18,
     "erase_write_forward": 1 << 21, "erase_write_backward": 1 << 21,
 }
-"""With `KERNEL_THREADS = "pool"`: the size (elements of its first array) from which a kernel
-splits its batch across threads; the kernels not named here never split. Handing a part to a pool
+"""With `KERNEL_THREADS = "pool"`, or `"numba"` for a kernel without a parallel build: the size
+(elements of its first array) from which a kernel splits its batch across threads; the kernels
+not named here never split. Handing a part to a pool
 thread costs a few tenths of a millisecond (waking the other core), so only calls that take longer
-than that gain: the dense link at N = 256 and up, the erase-and-write and the sparse directional
-mix from N = 1024 (`python bench/bench_dnc.py --kernel_threads pool`)."""
+than that gain: the dense link at N = 256 and up, the usage and allocation from a batch of 256 at
+N = 256 (the dream's), the erase-and-write and the sparse directional mix from N = 1024
+(`python bench/bench_dnc.py --kernel_threads pool`)."""
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
@@ -104,7 +108,7 @@ def run(name: str, *args) -> None:
         kernels.run_parallel(name, threads, *args)
         return
     split_from = SPLIT_MIN_ELEMENTS.get(name)
-    if mode != "pool" or split_from is None or big.size < split_from:
+    if mode == "serial" or split_from is None or big.size < split_from:
         kernel(*args)
         return
     if _POOL is None or _POOL_SIZE != threads - 1:

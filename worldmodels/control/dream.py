@@ -19,6 +19,7 @@ from worldmodels.core.errors import UserError
 from worldmodels.core.layout import stage_dir
 from worldmodels.data.episodes import load_episode
 from worldmodels.data.rollouts import rollout_ids, rollout_path
+from worldmodels.memory.mdnrnn import select_rows
 from worldmodels.memory.sampler import draw, sample_mixture
 
 
@@ -83,11 +84,6 @@ def dream(model, z0: np.ndarray, actions: np.ndarray, temperature: float, rng: n
         if not running.any():
             break
     return z, alive
-
-
-def select_rows(state, rows: torch.Tensor):
-    """The rows `rows` of a recurrent state (a named tuple of (B, ...) tensors)."""
-    return type(state)(*(t[rows] for t in state))
 
 
 COMPACT_SHARE = 1 / 8

@@ -80,6 +80,12 @@ class LSTMCore(nn.Module):
         return torch.sigmoid(o) * torch.tanh(c), c
 
 
+def select_rows(state, rows: torch.Tensor):
+    """The rows `rows` (a (B,) mask or indices) of a Model's recurrent state (`LSTMState` or the
+    DNC's: named tuples of (B, ...) tensors)."""
+    return type(state)(*(t[rows] for t in state))
+
+
 class DNCCore(nn.Module):
     """The DNC as a recurrent layer: its output y_t (B, H) feeds the heads."""
 
