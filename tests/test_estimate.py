@@ -125,6 +125,17 @@ def test_an_episode_cost_is_fitted_from_short_and_long_episodes():
     assert short.per_step == pytest.approx(0.02) and short.per_episode == 0  # episodes end before 10 steps
 
 
+def test_real_episodes_keep_busy_the_workers_their_tasks_fill():
+    """A pixel game's episodes run in lockstep batches of 8, a Pommerman game is a task of its own; the
+    tasks run in waves of `cores`."""
+    assert estimate.lockstep_workers("DoomTakeCover", 2, 8) == 1  # one batch: one worker
+    assert estimate.lockstep_workers("DoomTakeCover", 2, 16) == 2
+    assert estimate.lockstep_workers("DoomTakeCover", 2, 100) == pytest.approx(13 / 7)  # 13 batches, 7 waves
+    assert estimate.lockstep_workers("CarRacing", 48, 1024) == pytest.approx(128 / 3)
+    assert estimate.lockstep_workers("PommeTeamCompetition", 2, 3) == pytest.approx(1.5)
+    assert estimate.lockstep_workers("DoomTakeCover", 2, 0) == 1
+
+
 def test_a_curriculum_bounds_each_generations_episodes():
     settings = run.resolve("controller", ["--tag", "dtc/mdn-lstm"])  # curriculum 500,10; cap 2,100
     caps = estimate.generation_caps(settings, 200, 2100)

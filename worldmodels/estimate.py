@@ -55,7 +55,7 @@ from dnc.fast.perf import count_saved
 from envs import game_spec
 from envs.pommerman.constants import NUM_ACTIONS
 from envs.pommerman.frame import FRAME_SIZE
-from worldmodels.control.agent import LOCKSTEP, EpisodeJob, forget_worker, run_episodes
+from worldmodels.control.agent import LOCKSTEP, EpisodeJob, forget_worker, lockstep_tasks, run_episodes
 from worldmodels.control.dream import dream_returns
 from worldmodels.control.policy import controller_shape
 from worldmodels.core import seeding, tags
@@ -122,6 +122,13 @@ def projected(step, folder, work, per_unit: float, low_units: float, high_units:
         per_unit = 0.0
     low, high = per_unit * low_units / workers, per_unit * high_units / workers
     return Estimate(step, folder, work, (low + high) / 2, low, high, **rest)
+
+
+def lockstep_workers(game: str, cores: int, episodes: int) -> float:
+    """The workers a call of `episodes` real episodes keeps busy on average: its tasks (a pixel game's
+    lockstep batches, `worldmodels.control.agent.run_jobs`; a Pommerman game each) in waves of `cores`."""
+    tasks = lockstep_tasks(episodes) if game_spec(game).pixels else episodes
+    return tasks / math.ceil(tasks / cores) if tasks else 1.0
 
 
 # -------------------------------------------------------------------------------------- measuring
@@ -591,6 +598,7 @@ def estimate_controller(ws: Workspace, argv: list[str]) -> list[Estimate]:
     real_length = min(random_length, real_cap)
     evals = (generations // settings.eval_interval if settings.eval_interval and not open_ended else 0) * \
         settings.eval_rollouts
+    eval_workers = lockstep_workers(settings.game, ws.cores, settings.eval_rollouts)
     estimates = []
     if settings.in_dream:
         per = dream_rate(ws, argv, settings, described)
@@ -603,19 +611,24 @@ def estimate_controller(ws: Workspace, argv: list[str]) -> list[Estimate]:
             complete=complete, counts={"generations": generations, "episodes": generations * population},
             open_ended=open_ended))
         policies = len(importlib.import_module("worldmodels.dream_check").policy_names(settings.game))
-        checks = evals + settings.dream_check * policies
-        check_low, check_high = (real.seconds(checks, checks * n) for n in (real_length, real_cap))
+        fixed = settings.dream_check * policies  # the dream check's episodes, one task each
+        checks = evals + fixed
+        check_low, check_high = (real.seconds(evals, evals * n) / eval_workers
+                                 + real.seconds(fixed, fixed * n) / max(1, min(ws.cores, fixed))
+                                 for n in (real_length, real_cap))
         what = f"{checks:,} episodes of {real_length:,.0f} to {real_cap:,} steps"
     else:
         checks = generations * population + evals
-        check_low, check_high = (real.seconds(checks, population * n + evals * m)
+        workers = lockstep_workers(settings.game, ws.cores, population)
+        check_low, check_high = (real.seconds(generations * population, population * n) / workers
+                                 + real.seconds(evals, evals * m) / eval_workers
                                  for n, m in ((low, real_length), (high, real_cap)))
         what = (f"{said} x {settings.lambda_} x {settings.trials} episodes of up to {caps.max():,.0f} steps"
                 + (f", and {evals:,} test episodes" if evals else ""))
     if checks:
         estimates.append(projected(
             "controller: real episodes" if settings.in_dream else "controller", folder, what,
-            1.0, check_low, check_high, ws.cores,
+            1.0, check_low, check_high,
             disk=0, memory=ws.cores * resident_bytes(), basis=str(real),
             complete=complete, counts={"episodes": checks},
             open_ended=open_ended and not settings.in_dream))
@@ -641,7 +654,8 @@ def estimate_test(ws: Workspace, argv: list[str]) -> list[Estimate]:
         estimates.append(projected(
             f"test: {label}", folder_of(settings, "test"), f"{settings.rollouts} episodes of {short:,.0f} to "
             f"{long:,.0f} steps", 1.0, real.seconds(settings.rollouts, settings.rollouts * short),
-            real.seconds(settings.rollouts, settings.rollouts * long), min(ws.cores, settings.rollouts), disk=0,
+            real.seconds(settings.rollouts, settings.rollouts * long),
+            lockstep_workers(settings.game, ws.cores, settings.rollouts), disk=0,
             memory=ws.cores * resident_bytes(), basis=str(real), complete=complete,
             counts={"episodes": settings.rollouts}))
     return estimates
