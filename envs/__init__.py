@@ -1,7 +1,8 @@
 """The games of the thesis (section 2.5), behind one factory.
 
 `make_env(game)` builds the environment a stage steps: Gymnasium's `CarRacing-v3` (the successor of
-the thesis's `CarRacing-v0`), ViZDoom's `take_cover` scenario (`envs.take_cover`), and the Pommerman
+the thesis's `CarRacing-v0`, with its frames drawn faster by `envs.car_racing`, pixel for pixel the
+same), ViZDoom's `take_cover` scenario (`envs.take_cover`), and the Pommerman
 team competition (`envs.pommerman`). Pixel games give `frame_resize` x `frame_resize` x 3 uint8
 frames through the validating `ResizeFrame` wrapper. Heavy simulators are imported only when a game
 is built, so `import envs` stays cheap.
@@ -35,7 +36,7 @@ class GameSpec:
 
 GAMES: dict[str, GameSpec] = {
     # CarRacing-v3 stops itself after 1,000 steps, as CarRacing-v0 did (thesis 2.5.1).
-    "CarRacing": GameSpec("CarRacing", "CarRacing-v3", True, (-1.0, 0.0, 0.0), (1.0, 1.0, 1.0),
+    "CarRacing": GameSpec("CarRacing", "WorldModels/CarRacing-v3", True, (-1.0, 0.0, 0.0), (1.0, 1.0, 1.0),
                           1000, force_actions=True, balance_no_actions=False),
     # 2,100 steps is World Models' cap on Take Cover episodes (and the thesis's dream cap, Table 4.6).
     "DoomTakeCover": GameSpec("DoomTakeCover", "WorldModels/DoomTakeCover-v0", True, (0.0, 0.0),
@@ -90,6 +91,9 @@ def _register() -> None:
     import gymnasium as gym  # lazy: as in make_env
 
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    if "WorldModels/CarRacing-v3" not in gym.registry:  # Gymnasium's CarRacing-v3, drawn faster
+        gym.register("WorldModels/CarRacing-v3", entry_point="envs.car_racing:CarRacing",
+                     max_episode_steps=GAMES["CarRacing"].max_episode_steps, reward_threshold=900)
     if "WorldModels/DoomTakeCover-v0" not in gym.registry:
         gym.register("WorldModels/DoomTakeCover-v0", entry_point="envs.take_cover:DoomTakeCover",
                      max_episode_steps=GAMES["DoomTakeCover"].max_episode_steps)

@@ -185,3 +185,64 @@ def test_game_specs_match_the_envs(doom, car):
     for env, name in ((doom, "DoomTakeCover"), (car, "CarRacing")):
         spec = game_spec(name)
         assert env.action_space.shape == (spec.action_dim,)
+
+
+# ------------------------------------------------------------------ CarRacing drawn faster, the same
+
+def test_car_racing_points_are_placed_as_pygame_places_them():
+    """`envs.car_racing.placed`: bit for bit what `Vector2.rotate_rad`, the zoom and the translation give
+    each point (Gymnasium's `_draw_colored_polygon`), at angles of both signs and beyond a turn; within
+    `Vector2`'s epsilon of a right angle `rotation` hands the frame back to Gymnasium's code."""
+    import math
+
+    from pygame.math import Vector2
+
+    from envs import car_racing
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-400, 400, (50, 4, 2))
+    for angle in (*rng.uniform(-20, 20, 30), 0.3, -0.3, 7.0, -7.0):
+        zoom, translation = rng.uniform(1, 20), tuple(rng.uniform(-3000, 3000, 2))
+        got = car_racing.placed(points, car_racing.rotation(angle), zoom, translation)
+        want = [[(v[0] * zoom + translation[0], v[1] * zoom + translation[1])
+                 for v in (Vector2(tuple(p)).rotate_rad(angle) for p in poly)] for poly in points]
+        assert got.tolist() == [[list(p) for p in poly] for poly in want]
+    for angle in (0.0, math.pi / 2, -math.pi, 3 * math.pi / 2 + 1e-7, 2 * math.pi - 1e-9, 4 * math.pi):
+        assert car_racing.rotation(angle) is None
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_car_racing_draws_the_frames_gymnasium_draws(seed):
+    """Whole episodes of `envs.car_racing.CarRacing` and Gymnasium's own, the same seed and random
+    actions (the opening zoom, turns, tiles visited and their colour changing, the car leaving the
+    road): every frame equal pixel for pixel, and every reward and ending."""
+    from gymnasium.envs.box2d.car_racing import CarRacing as GymnasiumCarRacing
+
+    from envs.car_racing import CarRacing
+
+    ours, theirs = CarRacing(), GymnasiumCarRacing()
+    try:
+        a, _ = ours.reset(seed=seed)
+        b, _ = theirs.reset(seed=seed)
+        assert np.array_equal(a, b)
+        rng = np.random.default_rng(seed)
+        for _ in range(250):
+            action = np.array([rng.uniform(-1, 1), rng.uniform(0.3, 1), rng.uniform(0, 0.1)])
+            got, want = ours.step(action), theirs.step(action)
+            assert np.array_equal(got[0], want[0]) and got[1:4] == want[1:4]
+            if got[2]:
+                break
+        assert ours.tile_visited_count == theirs.tile_visited_count > 0
+    finally:
+        ours.close()
+        theirs.close()
+
+
+def test_car_racing_is_the_fast_drawing():
+    env = make_env("CarRacing")
+    try:
+        from envs.car_racing import CarRacing
+
+        assert isinstance(env.unwrapped, CarRacing) and env.spec.max_episode_steps == 1000
+    finally:
+        env.close()
