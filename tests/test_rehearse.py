@@ -3,6 +3,7 @@ goes; its verdict on a measured time."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from worldmodels import rehearse
@@ -38,6 +39,8 @@ def test_a_measured_time_agrees_within_a_quarter_of_the_range():
     assert rehearse.agrees(249.0, 100.0, 200.0) and not rehearse.agrees(251.0, 100.0, 200.0)
     assert not rehearse.agrees(74.0, 100.0, 200.0)
     assert rehearse.agrees(30.0, 10.0, 20.0) is None  # too short to judge: fixed costs outweigh the work
+    # an estimate summed from NumPy numbers (a curriculum's caps) still gives a plain bool, for the JSON
+    assert rehearse.agrees(150.0, np.float64(100.0), np.float64(200.0)) is True
 
 
 @pytest.mark.slow

@@ -78,7 +78,7 @@ def agrees(measured: float, low: float, high: float) -> bool | None:
     """Whether `measured` is within `TOLERANCE` of [low, high]; None for a stage too short to judge."""
     if high < JUDGED_FROM:
         return None
-    return (1 - TOLERANCE) * low <= measured <= (1 + TOLERANCE) * high
+    return bool((1 - TOLERANCE) * low <= measured <= (1 + TOLERANCE) * high)  # not NumPy's bool: JSON
 
 
 def rehearse(tag: str, flags: list[str]) -> list[dict]:
@@ -104,7 +104,7 @@ def rehearse(tag: str, flags: list[str]) -> list[dict]:
         start = time.perf_counter()
         run.run_stage(sliced, name, flags)
         seconds = time.perf_counter() - start
-        low, high = sum(r.low for r in predicted), sum(r.high for r in predicted)
+        low, high = float(sum(r.low for r in predicted)), float(sum(r.high for r in predicted))
         rows.append({"stage": name, "measured_s": round(seconds, 1), "estimate_low_s": round(low, 1),
                      "estimate_high_s": round(high, 1), "agrees": agrees(seconds, low, high),
                      "work": "; ".join(r.work for r in predicted)})
