@@ -10,7 +10,9 @@ x + cos a y`, with libm's `cos` and `sin`) and the same screen test, and the pol
 drawn with the same pygame calls in the same order, so every frame is the same, pixel for pixel
 (tests/test_envs.py compares whole episodes with Gymnasium's). An angle within `Vector2`'s
 epsilon of a right angle, where `Vector2` rotates exactly by swapping coordinates, is drawn by
-Gymnasium's own code.
+Gymnasium's own code. The first frame a process draws is drawn both ways and compared: with a
+pygame or Gymnasium whose drawing differs from the tested ones, the process warns once and draws
+every frame with Gymnasium's code.
 
 The score in the corner is written with one font for the whole episode and each text rendered
 once (`FontCache`), where Gymnasium opens the font and renders the text anew every frame; the
@@ -23,12 +25,16 @@ bench/bench_rollouts.py --game CarRacing` times both.
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from contextlib import contextmanager
 
 import numpy as np
-import pygame
-from gymnasium.envs.box2d import car_racing as gym_car_racing
-from pygame import gfxdraw
+
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # before pygame's first import, as make_env
+import pygame  # noqa: E402
+from gymnasium.envs.box2d import car_racing as gym_car_racing  # noqa: E402
+from pygame import gfxdraw  # noqa: E402
 
 WINDOW_W, WINDOW_H = gym_car_racing.WINDOW_W, gym_car_racing.WINDOW_H
 MARGIN = gym_car_racing.MAX_SHAPE_DIM  # a polygon with a point this near the screen is drawn
@@ -132,10 +138,35 @@ class CarRacing(gym_car_racing.CarRacing):
             self._road_key = key
         return self._road
 
+    verified: bool | None = None
+    """Whether this process's first frame, drawn both ways, came out the same (None: not yet). Where it
+    did not (another pygame or Gymnasium than the tested ones), every frame is Gymnasium's."""
+
     def _render_road(self, zoom, translation, angle):
         cos_sin = rotation(angle)
-        if cos_sin is None:
+        if cos_sin is not None and CarRacing.verified is None:
+            CarRacing.verified = self._same_as_gymnasium(zoom, translation, angle, cos_sin)
+            if not CarRacing.verified:
+                warnings.warn("envs.car_racing: the fast drawing differs from Gymnasium's with these pygame and "
+                              "Gymnasium versions; drawing with Gymnasium's code (slower, the same frames)",
+                              stacklevel=2)
+        if cos_sin is None or not CarRacing.verified:
             return super()._render_road(zoom, translation, angle)
+        self._draw_road(zoom, translation, cos_sin)
+
+    def _same_as_gymnasium(self, zoom, translation, angle, cos_sin) -> bool:
+        """Draw this frame's field and road both ways on copies of the surface and compare the pixels."""
+        surface = self.surf
+        try:
+            self.surf = ours = surface.copy()
+            self._draw_road(zoom, translation, cos_sin)
+            self.surf = theirs = surface.copy()
+            super()._render_road(zoom, translation, angle)
+            return bool(np.array_equal(pygame.surfarray.array3d(ours), pygame.surfarray.array3d(theirs)))
+        finally:
+            self.surf = surface
+
+    def _draw_road(self, zoom, translation, cos_sin) -> None:
         translation = (translation[0], translation[1])
         self._fill(placed(self._FIELD, cos_sin, zoom, translation)[0], self.bg_color)
         grass = placed(self._GRASS, cos_sin, zoom, translation)

@@ -246,3 +246,26 @@ def test_car_racing_is_the_fast_drawing():
         assert isinstance(env.unwrapped, CarRacing) and env.spec.max_episode_steps == 1000
     finally:
         env.close()
+
+
+def test_car_racing_draws_with_gymnasium_where_its_first_frame_differs(monkeypatch):
+    """Where the fast drawing's first frame differs from Gymnasium's (another pygame or Gymnasium),
+    the process warns once and every frame is Gymnasium's."""
+    from gymnasium.envs.box2d.car_racing import CarRacing as GymnasiumCarRacing
+
+    from envs.car_racing import CarRacing
+
+    monkeypatch.setattr(CarRacing, "verified", None)
+    monkeypatch.setattr(CarRacing, "_draw_road", lambda self, zoom, translation, cos_sin: None)  # draws nothing
+    ours, theirs = CarRacing(), GymnasiumCarRacing()
+    try:
+        with pytest.warns(UserWarning, match="the fast drawing differs from Gymnasium's"):
+            a, _ = ours.reset(seed=5)
+        assert CarRacing.verified is False
+        b, _ = theirs.reset(seed=5)
+        assert np.array_equal(a, b)
+        for _ in range(5):
+            assert np.array_equal(ours.step(np.array([0.2, 0.5, 0.0]))[0], theirs.step(np.array([0.2, 0.5, 0.0]))[0])
+    finally:
+        ours.close()
+        theirs.close()
