@@ -72,7 +72,7 @@ def dream_unsplit(model, shape, params, z0, steps) -> tuple[float, float]:
     from dnc.fast import threads
 
     split = dict(threads.SPLIT_MIN_ELEMENTS)
-    unsplit = {k: v for k, v in split.items() if k not in threads.kernels.PARALLEL and threads.KERNEL_THREADS != "pool"}
+    unsplit = {k: v for k, v in split.items() if k in threads.kernels.PARALLEL_KERNELS}  # the others serial
     times = {"split": [], "unsplit": []}
     try:
         for order in (("split", "unsplit"), ("unsplit", "split")):

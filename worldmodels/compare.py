@@ -45,7 +45,7 @@ import numpy as np
 
 from worldmodels import dnc_vs_lstm, run
 from worldmodels.core import seeding, stats, tags
-from worldmodels.core.artefacts import Field, atomic_write, load_npz, write_json
+from worldmodels.core.artefacts import Field, atomic_write, load_npz, without_nan, write_json
 from worldmodels.core.cli import resolve
 from worldmodels.core.errors import UserError, report_errors
 from worldmodels.core.layout import stage_dir
@@ -315,15 +315,6 @@ def _finite(text) -> bool:
         return False
 
 
-def _without_nan(obj):
-    """`obj` with NaN as None (JSON's null: one seed has no spread, a test needs two seeds a side)."""
-    if isinstance(obj, dict):
-        return {k: _without_nan(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_without_nan(v) for v in obj]
-    return None if isinstance(obj, float) and math.isnan(obj) else obj
-
-
 def write_report(folder: Path, report: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     if report["tags"]:
@@ -338,7 +329,7 @@ def write_report(folder: Path, report: dict) -> None:
     plot_seed_curves(curves([*report["tags"], *report["evaluations"]],
                             {"held-out loss": ("model_log", "epoch", "val_nll", "val_mse")}), folder / "model.png",
                      xlabel="epoch")
-    slim = _without_nan(json.loads(json.dumps(report)))
+    slim = without_nan(json.loads(json.dumps(report)))
     for t in [*slim["tags"], *slim["evaluations"]]:
         for s in t["per_seed"]:
             s.pop("controller_log"), s.pop("model_log")

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from worldmodels.core import stats
-from worldmodels.core.artefacts import atomic_write, write_json
+from worldmodels.core.artefacts import atomic_write, without_nan, write_json
 from worldmodels.core.errors import UserError, report_errors
 
 CSV = "generalise_seeds.csv"
@@ -107,15 +107,6 @@ def summary_line(report: dict) -> str:
     return "; ".join(parts)
 
 
-def _finite(obj):
-    """NaN as null, for JSON."""
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return None if isinstance(obj, float) and not np.isfinite(obj) else obj
-
-
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folder", help="DATA_DIR/dnc/TASK, where dnc.tasks --generalise --seeds wrote "
@@ -124,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
     folder = Path(args.folder)
     lengths, seeds, errors, trained = read_errors(folder)
     report = summarize(lengths, seeds, errors, trained, np.random.default_rng(0))
-    write_json(folder / "generalise_report.json", _finite(report))
+    write_json(folder / "generalise_report.json", without_nan(report))
     with atomic_write(folder / "generalise_report.md") as temporary:
         temporary.write_text(markdown(report, folder))
     print(f"{folder / 'generalise_report.md'}: {summary_line(report)}")

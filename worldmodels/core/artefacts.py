@@ -17,6 +17,7 @@ import contextlib
 import errno
 import io
 import json
+import math
 import os
 import re
 import struct
@@ -271,6 +272,15 @@ def _format(shape: tuple[Dim, ...]) -> str:
 
 def _bindings(bound: Mapping[str, int]) -> str:
     return ", ".join(f"{name}={value}" for name, value in bound.items())
+
+
+def without_nan(obj):
+    """`obj` (nested dicts and lists) with every NaN as None, JSON's null."""
+    if isinstance(obj, dict):
+        return {k: without_nan(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [without_nan(v) for v in obj]
+    return None if isinstance(obj, float) and math.isnan(obj) else obj
 
 
 def write_json(path: str | os.PathLike, obj) -> Path:
