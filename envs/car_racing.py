@@ -124,16 +124,19 @@ class CarRacing(gym_car_racing.CarRacing):
     _GRASS = grass_patches()
     _FIELD = field()
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._fonts = FontCache()
+        self._road_key, self._road = None, None
+
     def _render(self, mode: str):
-        if not hasattr(self, "_fonts"):
-            self._fonts = FontCache()
         with self._fonts.standing_in():
             return super()._render(mode)
 
     def _road_points(self) -> np.ndarray:
         """The road tiles' corners (T, 4, 2), kept while the track is the same."""
         key = (id(self.road_poly), len(self.road_poly))
-        if getattr(self, "_road_key", None) != key:
+        if self._road_key != key:
             self._road = np.array([poly for poly, _ in self.road_poly], np.float64).reshape(-1, 4, 2)
             self._road_key = key
         return self._road
