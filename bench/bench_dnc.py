@@ -17,9 +17,10 @@ outputs are checked against the `DNC`'s before anything is timed).
 
 `--against DIR` times this checkout's DNC against the `dnc/` package of another checkout `DIR`
 (for example `git worktree add /tmp/before HEAD~1`), paired round by round in one process: the
-dense and the sparse (K = 8) step at B = 32, N = 256, and the training rate of the quick MDN-DNC
-(`dtc-quick/mdn-dnc`: N = 64, W = 32, R = 4, hidden 256, batches of 16; an MDN-RNN of this
-checkout whose DNC is either package's, with the same weights). `paired` below 1 is faster than
+dense and the sparse (K = 8) step at B = 32, N = 256, and the training rates of the quick MDN-DNC
+(`dtc-quick/mdn-dnc`: N = 64, W = 32, R = 4, hidden 256) and of the thesis's (`dtc/mdn-dnc`: N = 256,
+W = 64, R = 4, hidden 512), batches of 16 (an MDN-RNN of this checkout whose DNC is either
+package's, with the same weights). `paired` below 1 is faster than
 the other checkout.
 
 Time: forward+backward passes over `--steps` timesteps, divided by the timesteps, after one
@@ -201,11 +202,15 @@ QUICK_MODEL = dict(z_dim=64, action_dim=2, hidden_dim=256, mixtures=5, predict_d
 """The quick MDN-DNC of `dtc-quick/mdn-dnc` (Take Cover's latent and actions)."""
 
 
-def quick_model(dnc_class=None) -> MDNRNN:
-    """The quick MDN-DNC with seed-0 weights; with `dnc_class`, its DNC replaced by one of that class
-    carrying the same weights."""
+THESIS_MODEL = dict(QUICK_MODEL, hidden_dim=512, memory_slots=256, memory_width=64)
+"""The MDN-DNC of `dtc/mdn-dnc` (Table 4.7: N = 256, W = 64, R = 4, hidden 512)."""
+
+
+def quick_model(dnc_class=None, sizes: dict = QUICK_MODEL) -> MDNRNN:
+    """The quick MDN-DNC (or another of `sizes`) with seed-0 weights; with `dnc_class`, its DNC
+    replaced by one of that class carrying the same weights."""
     torch.manual_seed(0)
-    model = MDNRNN(**QUICK_MODEL)
+    model = MDNRNN(**sizes)
     if dnc_class is not None:
         mine = model.core.dnc
         other = dnc_class(mine.input_size, mine.output_size, mine.hidden_size, mine.memory_slots,
@@ -262,9 +267,11 @@ def against(a, device) -> int:
                                (f"N=256 {label}, this", mine, dnc_forward)], B, T, X, repeats, device)
     quick_b, quick_t = 16, 64
     forward = training_pass(quick_b, quick_t)
-    rows += measure_group([("quick MDN-DNC training, against", quick_model(other.DNC).to(device), forward),
-                           ("quick MDN-DNC training, this", quick_model().to(device), forward)],
-                          quick_b, quick_t, X, repeats, device)
+    for label, sizes in (("quick", QUICK_MODEL), ("thesis", THESIS_MODEL)):
+        theirs, mine = quick_model(other.DNC, sizes).to(device), quick_model(None, sizes).to(device)
+        rows += measure_group([(f"{label} MDN-DNC training, against", theirs, forward),
+                               (f"{label} MDN-DNC training, this", mine, forward)],
+                              quick_b, quick_t, X, repeats, device)
     print(f"\n{'configuration':34s} {'B':>3s} {'ms/step':>9s} {'median':>9s} {'paired':>7s} {'steps/s':>9s}")
     for r in rows:
         print(f"{r['name']:34s} {r['B']:3d} {r['ms']:9.3f} {r['median_ms']:9.3f} {r['paired']:7.3f} "

@@ -444,6 +444,38 @@ def test_gradcheck_through_full_steps_with_allocation(kw):
     assert torch.autograd.gradcheck(run, (x, weight, bias), atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
+@pytest.mark.parametrize("rows", [3, 4096])
+def test_controller_weights_gradient_summed_over_the_steps_equals_the_reference(rows, monkeypatch):
+    """The fast layer takes the controller's weight gradient over many steps at once
+    (`SequenceProduct`, in parts of `ROWS` rows): the same gradients as autograd's step by step, a
+    second backward through a kept graph the same again, a loss on the first steps only its own,
+    and float64 numerical gradients of the controller's weights agree."""
+    from dnc.fast.controller import SequenceProduct
+
+    monkeypatch.setattr(SequenceProduct, "ROWS", rows)  # 3: a part every two steps of B = 2
+    fast, ref = make(), make(fused=False)
+    x = inputs(7, 2)
+    y_f, _ = fast(x)
+    y_r, _ = ref(x)
+    weights = lambda m: [m.controller.weight_ih, m.controller.weight_hh, m.controller.bias_ih]  # noqa: E731
+    for loss_f, loss_r in [(y_f.sum(), y_r.sum()), ((y_f[:3] ** 2).sum(), (y_r[:3] ** 2).sum())]:
+        got = torch.autograd.grad(loss_f, weights(fast), retain_graph=True)
+        again = torch.autograd.grad(loss_f, weights(fast), retain_graph=True)
+        want = torch.autograd.grad(loss_r, weights(ref), retain_graph=True)
+        for a, b, c in zip(got, again, want, strict=True):
+            torch.testing.assert_close(a, c, rtol=1e-9, atol=1e-12)
+            assert torch.equal(a, b)
+
+    def run(weight_hh, bias_ih):
+        params = dict(fast.named_parameters())
+        params["controller.weight_hh"], params["controller.bias_ih"] = weight_hh, bias_ih
+        return torch.func.functional_call(fast, params, (inputs(4, 2),))[0]
+
+    args = (fast.controller.weight_hh.detach().clone().requires_grad_(),
+            fast.controller.bias_ih.detach().clone().requires_grad_())
+    assert torch.autograd.gradcheck(run, args, atol=1e-6, rtol=1e-4, fast_mode=True)
+
+
 def test_previous_read_vectors_reach_the_controller():
     model = make()
     _, s = model(inputs(3, 2))

@@ -63,6 +63,108 @@ def joined_weights(weight_ih, weight_hh, bias_ih, bias_hh):
     return torch.cat([weight_ih, weight_hh], dim=1), (bias_ih + bias_hh).unsqueeze(1)
 
 
+def controller_product(weight: torch.Tensor, bias: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+    """The gates' pre-activations `[B, 4H]` from the joined weights `[4H, K]`, `[4H, 1]` and
+    `[x_t ; flatten(r_{t-1}) ; h_{t-1}]` `[B, K]`, taken transposed (`W inputs^T` `[4H, B]`): MKL
+    shares a product with `4H` rows between its threads, where one with `B` rows (a few dozen) it
+    hardly does."""
+    return torch.addmm(bias, weight, inputs.t()).t()
+
+
+class SequenceProduct:
+    """`controller_product` for every step of one sequence under autograd, the weights' gradient
+    taken over many steps at once.
+
+    Autograd would give each step's product its own weight gradient, `grad^T inputs`: a product
+    over `B` rows (a few dozen) writing all of `[4H, K]`, and a sum into the gradient so far, at
+    every step; at the thesis's sizes (`[2048, 835]`, B = 16) these were a sixth of a training
+    step. Here each step's backward gives its inputs' gradient only and keeps `(inputs, grad)`;
+    the weights' gradient is one product over the kept steps (`[4H, n B] x [n B, K]`), taken when
+    `ROWS` rows are kept (bounding the memory) and when the last step's backward has run. The sum
+    is the same; only its order differs (to float rounding).
+
+    `product = SequenceProduct(weight, bias)`, then `gates = product(inputs)` at each step.
+    """
+
+    ROWS = 4096
+    """Kept rows (steps x batch) after which the weights' gradient so far is taken."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor):
+        self.kept: list[tuple[torch.Tensor, torch.Tensor]] = []  # (inputs [B, K], grad [B, 4H])
+        self.rows = 0
+        self.summed: tuple[torch.Tensor, torch.Tensor] | None = None  # the gradient of taken steps
+        self.weight, self.bias = _SummedGradient.apply(weight, bias, self)
+
+    def __call__(self, inputs: torch.Tensor) -> torch.Tensor:
+        return _StepProduct.apply(self.weight, self.bias, inputs, self)
+
+    def keep(self, inputs: torch.Tensor, grad: torch.Tensor) -> None:
+        self.kept.append((inputs, grad))
+        self.rows += inputs.shape[0]
+        if self.rows >= self.ROWS:
+            self.take()
+
+    def take(self) -> None:
+        """Add the kept steps' `(grad^T inputs, sum(grad))` to `summed`, and forget them."""
+        if not self.kept:
+            return
+        inputs = torch.cat([x for x, _ in self.kept])
+        grad = torch.cat([g for _, g in self.kept])
+        self.kept, self.rows = [], 0
+        weight, bias = grad.t() @ inputs, grad.sum(0).unsqueeze(1)
+        if self.summed is not None:
+            weight, bias = weight.add_(self.summed[0]), bias.add_(self.summed[1])
+        self.summed = weight, bias
+
+    def gradient(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The weights' gradient over every step whose backward ran since the last call."""
+        self.take()
+        summed, self.summed = self.summed, None
+        return (None, None) if summed is None else summed
+
+
+class _SummedGradient(torch.autograd.Function):
+    """`(weight, bias, product) -> (weight, bias)`, views for the steps to use: its backward runs
+    after every step's (they all read these views) and hands the weights their summed gradient."""
+
+    @staticmethod
+    def forward(ctx, weight, bias, product):
+        ctx.set_materialize_grads(False)
+        ctx.product = product
+        return weight.view_as(weight), bias.view_as(bias)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_weight, grad_bias):
+        weight, bias = ctx.product.gradient()
+        if grad_weight is not None:  # a use of the views other than the steps' (none in the DNC)
+            weight = grad_weight if weight is None else weight + grad_weight
+        if grad_bias is not None:
+            bias = grad_bias if bias is None else bias + grad_bias
+        return weight, bias, None
+
+
+class _StepProduct(torch.autograd.Function):
+    """One step's `controller_product` on `SequenceProduct`'s views; its backward gives the inputs'
+    gradient and leaves the weights' to the sequence."""
+
+    @staticmethod
+    def forward(ctx, weight, bias, inputs, product):
+        ctx.save_for_backward(weight, inputs)
+        ctx.product = product
+        return controller_product(weight, bias, inputs)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        weight, inputs = ctx.saved_tensors
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
+            ctx.product.keep(inputs, grad)
+        # (W^T grad^T)^T: the product with K rows, which MKL shares between its threads
+        grad_inputs = torch.mm(weight.t(), grad.t()).t() if ctx.needs_input_grad[2] else None
+        return None, None, grad_inputs, None
+
+
 class LSTMGates(torch.autograd.Function):
     """`(gates [B, 4H], c_{t-1} [B, H]) -> (h_t, c_t)`: an LSTM cell's squashing and products in one
     Function. The same values as `nn.LSTMCell`'s; it saves the squashed gates and the two cells

@@ -4,8 +4,8 @@
 stands for a line of the reference step (the equation numbers match); where several equations
 are one Function here, the comment names them all:
 
-* controller (1): `nn.LSTMCell`'s two products as one, on weights joined once per sequence, and
-  `LSTMGates`;
+* controller (1): `nn.LSTMCell`'s two products as one, on weights joined once per sequence (under
+  autograd their gradient taken over many steps at once, `SequenceProduct`), and `LSTMGates`;
 * interface (2): `SquashedInterface`;
 * retention, usage, allocation (4-6): `UsageAllocation`, with the allocation's gate of eq. 7;
 * write weighting and erase and write (3, 7, 8): `WeightedWrite`;
@@ -34,7 +34,14 @@ from .. import addressing as A
 from ..interface import INTERFACE_PARTS
 from . import addressing as FA
 from . import link as FL
-from .controller import SquashedInterface, joined_weights, lstm_gates, squashed_parts
+from .controller import (
+    SequenceProduct,
+    SquashedInterface,
+    controller_product,
+    joined_weights,
+    lstm_gates,
+    squashed_parts,
+)
 from .memory_tape import MemoryTape, outer_hooks_active
 from .threads import use_kernels
 
@@ -57,10 +64,7 @@ class Stepper:
     def controller_weights(self, module) -> tuple[torch.Tensor, torch.Tensor]:
         """The controller's `[W_ih, W_hh]` `[4H, X + R W + H]` and `b_ih + b_hh` `[4H, 1]`: one product
         per step on `[x_t ; flatten(r_{t-1}) ; h_{t-1}]` instead of two and a sum (built once per
-        sequence, so their gradients are split once per sequence, not once per step).
-
-        The step takes the product transposed, `W [x ; r ; h]^T` `[4H, B]`: MKL shares a product with
-        `4H` rows between its threads, where one with `B` rows (a few dozen) it hardly does."""
+        sequence, so their gradients are split once per sequence, not once per step)."""
         cell = module.controller
         params = (cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
         if torch.is_grad_enabled():
@@ -79,15 +83,17 @@ class Stepper:
 
     # -- one step -------------------------------------------------------------------------------
     def step(self, m, x: torch.Tensor, s, in_place: bool = False, tape: MemoryTape | None = None, t: int = 0,
-             controller: tuple[torch.Tensor, torch.Tensor] | None = None):
+             controller: tuple[torch.Tensor, torch.Tensor] | SequenceProduct | None = None):
         """Equations 1-13 for one step, as `DNC.reference_step`. With a `tape`, the new memory is
         recorded as step `t` before anything saves it; `controller`: `controller_weights()`, if
-        already built; `m` is the module."""
+        already built, or the sequence's `SequenceProduct`; `m` is the module."""
         B = x.shape[0]
         # 1. controller, fed the previous read vectors (nn.LSTMCell's two products as one)
-        weight, bias = self.controller_weights(m) if controller is None else controller
         inputs = torch.cat([x, s.r.reshape(B, -1), s.h], dim=-1)
-        gates = torch.addmm(bias, weight, inputs.t()).t()  # [4H, B]: see controller_weights
+        if isinstance(controller, SequenceProduct):
+            gates = controller(inputs)
+        else:
+            gates = controller_product(*(self.controller_weights(m) if controller is None else controller), inputs)
         h, c = lstm_gates(gates, s.c)
         # 2. interface
         xi = m.interface(h)
@@ -150,6 +156,8 @@ class Stepper:
             else:
                 tape = MemoryTape(every, FA.erase_and_write, state.memory)
         controller = self.controller_weights(m)
+        if torch.is_grad_enabled() and controller[0].requires_grad:
+            controller = SequenceProduct(*controller)
         features = []
         with tape.hooks() if tape is not None else nullcontext():
             for t, x_t in enumerate(x.unbind(0), 1):
