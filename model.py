@@ -37,7 +37,7 @@ from worldmodels.core import seeding
 from worldmodels.core.artefacts import save_npz
 from worldmodels.core.checkpoints import module_arrays, resume_training, save_snapshot
 from worldmodels.core.cli import resolve
-from worldmodels.core.devices import set_threads, torch_device
+from worldmodels.core.devices import adam, set_threads, torch_device
 from worldmodels.core.errors import UserError, report_errors
 from worldmodels.core.executors import make_executor
 from worldmodels.core.layout import (
@@ -340,7 +340,7 @@ def main(argv: list[str] | None = None) -> Path:
     # 2. The MDN-RNN, its optimiser, and the snapshot to resume from.
     torch.manual_seed(settings.seed)
     model = build_model(described).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
+    optimizer = adam(model.parameters(), settings.learning_rate)
     generator = torch.Generator().manual_seed(settings.seed)  # kept in snapshots for later stochastic parts
     snapshot, progress = resume_training(settings, folder, model, optimizer, generator, {"epoch": 0})
 

@@ -31,7 +31,7 @@ from worldmodels.core import seeding
 from worldmodels.core.artefacts import check_headers, trained_epochs
 from worldmodels.core.checkpoints import resume_training, save_snapshot
 from worldmodels.core.cli import resolve
-from worldmodels.core.devices import autocast, bf16_supported, set_threads, torch_device
+from worldmodels.core.devices import adam, autocast, bf16_supported, set_threads, torch_device
 from worldmodels.core.errors import UserError, report_errors
 from worldmodels.core.executors import make_executor
 from worldmodels.core.layout import (
@@ -144,7 +144,7 @@ def train(settings: VisionSettings, folder: Path, paths: list[Path], device: tor
     """Train the Vision (thesis 3.1.2, 4.3.1.2), resuming from the snapshot if there is one."""
     torch.manual_seed(settings.seed)  # the initial weights
     vae = build_vision(to_dict(settings)).to(device).to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(vae.parameters(), lr=settings.learning_rate)
+    optimizer = adam(vae.parameters(), settings.learning_rate)
     generator = torch.Generator(device).manual_seed(seeding.int_seed(settings.seed, seeding.VISION_TRAINING))
     fresh = {"epoch": 0, "chunk": 0, "batch": 0, "iteration": 0}
     snapshot, progress = resume_training(settings, folder, vae, optimizer, generator, fresh)

@@ -1,9 +1,10 @@
 """Benchmarks of stages 2 and 3: VAE training, MDN-RNN training and the Numba sampler.
 
-Prints VAE training frames/s (fp32 and bf16 autocast), MDN-RNN training sequence-timesteps/s for
-an LSTM-512 and a DNC (N=256, W=64, R=4, hidden 512), the time one thesis-size epoch (10,000
-rollouts of about 500 steps) would take at those rates, and the Numba sampler against a
-per-sample Python loop and a vectorised NumPy version (target: at least 50x the loop).
+Prints VAE training frames/s (fp32 and bf16 autocast; the fused Adam the stages use against torch's
+default, paired), MDN-RNN training sequence-timesteps/s for an LSTM-512 and a DNC (N=256, W=64,
+R=4, hidden 512), the time one thesis-size epoch (10,000 rollouts of about 500 steps) would take at
+those rates, and the Numba sampler against a per-sample Python loop and a vectorised NumPy version
+(target: at least 50x the loop).
 
     python bench/bench_vision_model.py [--threads 2] [--batch 32]
 """
@@ -20,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from worldmodels.core.devices import autocast, bf16_supported  # noqa: E402
+from worldmodels.core.devices import adam, autocast, bf16_supported  # noqa: E402
 from worldmodels.memory.mdnrnn import MDNRNN, model_loss  # noqa: E402
 from worldmodels.memory.sampler import draw, sample_mixture  # noqa: E402
 from worldmodels.vision.vae import ConvVAE, vae_loss  # noqa: E402
@@ -36,10 +37,12 @@ def timed(fn, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-def vae_rate(bf16: bool, batch: int = 100) -> float:
+def vae_step(bf16: bool, fused_adam: bool = True, batch: int = 100):
+    """One VAE training step on a fixed batch (seed-0 weights), with the stages' Adam (`adam`) or
+    torch's default per-tensor one."""
     torch.manual_seed(0)
     vae = ConvVAE(64).to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(vae.parameters(), 1e-3)
+    optimizer = adam(vae.parameters(), 1e-3) if fused_adam else torch.optim.Adam(vae.parameters(), 1e-3)
     x = torch.rand(batch, 3, 64, 64).contiguous(memory_format=torch.channels_last)
 
     def step():
@@ -50,7 +53,26 @@ def vae_rate(bf16: bool, batch: int = 100) -> float:
         loss.backward()
         optimizer.step()
 
-    return batch / timed(step, 5)
+    return step
+
+
+def vae_rate(bf16: bool, batch: int = 100) -> float:
+    return batch / timed(vae_step(bf16, batch=batch), 5)
+
+
+def paired_adam(rounds: int = 5, batch: int = 100) -> tuple[float, float, float]:
+    """Frames/s with torch's default Adam and with the stages' fused one, and the median over
+    `rounds` of the per-round ratio (the two timed in turn, five steps each, so both meet the same
+    load)."""
+    steps = {"default": vae_step(False, False, batch), "fused": vae_step(False, True, batch)}
+    times = {name: [] for name in steps}
+    for step in steps.values():
+        step()  # warm-up
+    for r in range(rounds):
+        for name in (("default", "fused") if r % 2 == 0 else ("fused", "default")):
+            times[name].append(timed(steps[name], 5))
+    ratios = sorted(d / f for d, f in zip(times["default"], times["fused"], strict=True))
+    return batch / min(times["default"]), batch / min(times["fused"]), ratios[len(ratios) // 2]
 
 
 def model_rate(model_type: str, batch: int, length: int = 32) -> float:
@@ -111,6 +133,9 @@ def main() -> None:
     if bf16_supported(torch.device("cpu")):
         bf16 = vae_rate(True)
         print(f"  bf16 autocast       {bf16:8.0f} frames/s   ({bf16 / fp32:.1f}x fp32)")
+    default, fused, ratio = paired_adam()
+    print(f"  fp32, torch's default Adam {default:8.0f} frames/s; the stages' fused Adam {fused:8.0f} frames/s "
+          f"(paired rounds: {ratio:.2f}x)")
 
     print(f"\nMDN-RNN training, hidden 512, batch {args.batch} rollouts, TBPTT chunks of 32:")
     for model_type in ("lstm", "dnc"):

@@ -62,7 +62,7 @@ from worldmodels.core import seeding, tags
 from worldmodels.core.artefacts import save_npz
 from worldmodels.core.checkpoints import module_arrays
 from worldmodels.core.cli import resolve
-from worldmodels.core.devices import bf16_supported, set_threads
+from worldmodels.core.devices import adam, bf16_supported, set_threads
 from worldmodels.core.executors import resolve_cores
 from worldmodels.core.layout import stage_dir
 from worldmodels.core.settings import STAGES, identity, to_dict
@@ -392,7 +392,7 @@ def vision_rates(ws: Workspace, settings, frames_path: str) -> tuple:
         vae = build_vision(to_dict(settings)).to(memory_format=torch.channels_last)
         device = torch.device("cpu")
         use_bf16 = vae.autocast_bf16 and bf16_supported(device)
-        optimizer = torch.optim.Adam(vae.parameters(), lr=settings.learning_rate)
+        optimizer = adam(vae.parameters(), settings.learning_rate)
         generator = torch.Generator().manual_seed(settings.seed)
         batch = frames[np.arange(settings.batch_size) % len(frames)]
         x = vae.frames_to_tensor(batch, device)
@@ -459,7 +459,7 @@ def model_rates(ws: Workspace, settings, described: dict) -> tuple[float, float,
     def make():
         torch.manual_seed(0)
         model = build_model(described)
-        optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
+        optimizer = adam(model.parameters(), settings.learning_rate)
         S, B = min(settings.sequence_length, CALIBRATION_STEPS), settings.batch_size
         rng = np.random.default_rng(0)
         z = torch.as_tensor(rng.standard_normal((S + 1, B, described["z_dim"]), np.float32))

@@ -54,6 +54,14 @@ def load_optimizer(optimizer: torch.optim.Optimizer, data: dict, prefix: str) ->
             index, name = key[len(start):].split("/")
             state.setdefault(int(index), {})[name] = torch.from_numpy(np.array(value))
     optimizer.load_state_dict({"state": state, "param_groups": groups})
+    # Each moment in its parameter's memory layout: a fused Adam walks the two in memory order, so a
+    # channels-last convolution's moments loaded contiguous would update the wrong weights.
+    for group in optimizer.param_groups:
+        for param in group["params"]:
+            values = optimizer.state.get(param, {})
+            for name, value in values.items():
+                if torch.is_tensor(value) and value.shape == param.shape and value.stride() != param.stride():
+                    values[name] = torch.empty_like(param, dtype=value.dtype).copy_(value)
 
 
 def rng_arrays(generator: torch.Generator, prefix: str) -> dict[str, np.ndarray]:

@@ -50,3 +50,15 @@ def autocast(device: torch.device, enabled: bool):
     if not enabled:
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def adam(parameters, lr: float) -> torch.optim.Adam:
+    """Adam as the stages train with it: torch's fused implementation (all parameters in a few
+    kernels) where this torch has one for the parameters' device (CPU and CUDA from torch 2.4), else
+    the default. On the CPU it makes a Vision training step about 1.06x faster, the same updates to
+    float rounding (`python bench/bench_vision_model.py`, "fused Adam")."""
+    parameters = list(parameters)
+    try:
+        return torch.optim.Adam(parameters, lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # a torch, or a device, without the fused Adam
+        return torch.optim.Adam(parameters, lr=lr)
