@@ -55,8 +55,8 @@ def autocast(device: torch.device, enabled: bool):
 def adam(parameters, lr: float) -> torch.optim.Adam:
     """Adam as the stages train with it: torch's fused implementation (all parameters in a few
     kernels) where this torch has one for the parameters' device (CPU and CUDA from torch 2.4), else
-    the default. On the CPU it makes a Vision training step about 1.06x faster, the same updates to
-    float rounding (`python bench/bench_vision_model.py`, "fused Adam")."""
+    the default. On the development CPU it makes a Vision training step 1.03-1.06x faster, the same
+    updates to float rounding (`python bench/bench_vision_model.py`, its paired "fused Adam" row)."""
     parameters = list(parameters)
     try:
         return torch.optim.Adam(parameters, lr=lr, fused=True)
