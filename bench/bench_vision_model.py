@@ -78,7 +78,7 @@ def paired_adam(rounds: int = 5, batch: int = 100) -> tuple[float, float, float]
 def model_rate(model_type: str, batch: int, length: int = 32) -> float:
     torch.manual_seed(0)
     net = MDNRNN(64, 2, 512, 5, model_type=model_type, predict_done=True)
-    optimizer = torch.optim.Adam(net.parameters(), 1e-3)
+    optimizer = adam(net.parameters(), 1e-3)
     z, a = torch.randn(length + 1, batch, 64), torch.randn(length, batch, 2)
     done, mask = torch.zeros(length, batch, dtype=torch.bool), torch.ones(length, batch, dtype=torch.bool)
 
