@@ -135,13 +135,8 @@ class _SummedGradient(torch.autograd.Function):
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_weight, grad_bias):
-        weight, bias = ctx.product.gradient()
-        if grad_weight is not None:  # a use of the views other than the steps' (none in the DNC)
-            weight = grad_weight if weight is None else weight + grad_weight
-        if grad_bias is not None:
-            bias = grad_bias if bias is None else bias + grad_bias
-        return weight, bias, None
+    def backward(ctx, _grad_weight, _grad_bias):  # None: only the steps read the views
+        return (*ctx.product.gradient(), None)
 
 
 class _StepProduct(torch.autograd.Function):
