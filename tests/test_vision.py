@@ -87,3 +87,26 @@ def test_a_vision_with_other_settings_is_refused(rollouts, tmp_path):
     vision.main([*SMOKE, "--data_dir", str(data_dir), "--epoch", "1"])
     with pytest.raises(UserError, match=r"--z_dim 8 there, 16 here"):
         vision.main([*SMOKE, "--data_dir", str(data_dir), "--epoch", "1", "--z_dim", "16"])
+
+
+@pytest.mark.parametrize("vision_type", ["cvae", "vae"])
+def test_encoding_goes_in_calls_of_the_visions_encode_batch_and_equals_one_call(vision_type, monkeypatch):
+    """`encode_frames` cuts a rollout into calls of the Vision's `encode_batch` frames (64 for the
+    ConvVAE, whose activations of 256 frames outgrow a CPU's cache); the latents equal one call's."""
+    import torch
+
+    from worldmodels.vision.files import build_vision, encode_frames
+
+    torch.manual_seed(0)
+    vae = build_vision({"vision_type": vision_type, "z_dim": 8, "hidden_dims": [16]}).eval()
+    shape = (64, 64, 3) if vision_type == "cvae" else (375,)
+    frames = np.random.default_rng(0).integers(0, 13, (vae.encode_batch * 2 + 5, *shape), dtype=np.uint8)
+    whole = encode_frames(vae, frames, batch_size=len(frames))
+    calls = []
+    encode = vae.encode
+    monkeypatch.setattr(vae, "encode", lambda x: calls.append(len(x)) or encode(x))
+    mu, logvar = encode_frames(vae, frames)
+    assert calls == [vae.encode_batch, vae.encode_batch, 5]
+    assert vae.encode_batch == (64 if vision_type == "cvae" else 256)
+    np.testing.assert_allclose(mu, whole[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(logvar, whole[1], rtol=1e-5, atol=1e-5)

@@ -374,7 +374,7 @@ def estimate_vision(ws: Workspace, argv: list[str]) -> list[Estimate]:
     trained.append(projected("vision: latents", folder, f"{total:,.0f} frames encoded",
                              per_frame, total, total, min(ws.cores, len(lengths)),
                              disk=int(total * latent_bytes), memory=ws.cores * resident_bytes(),
-                             basis=f"{1e6 * per_frame:.0f} us per frame read and encoded on one core",
+                             basis=f"{1e6 * per_frame:.0f} us per frame read, encoded and written on one core",
                              complete=status.complete,
                              counts={"frames": int(total)}))
     return trained
@@ -382,9 +382,9 @@ def estimate_vision(ws: Workspace, argv: list[str]) -> list[Estimate]:
 
 def vision_rates(ws: Workspace, settings, frames_path: str) -> tuple:
     """For the Vision of these settings (once per its identity): seconds per training batch on the
-    stage's threads, seconds per frame encoded on one thread, seconds per frame read from a rollout
-    file (decompressed) on one thread, the bytes per frame of its latent files, the activation bytes
-    of a batch, the model, whether bf16 is used, and the bytes of a frame."""
+    stage's threads, seconds per frame encoded (a rollout a call) and written on one thread, seconds
+    per frame read from a rollout file (decompressed) on one thread, the bytes per frame of its latent
+    files, the activation bytes of a batch, the model, whether bf16 is used, and the bytes of a frame."""
     def make():
         frames = load_frames(frames_path)
         with threads(1):
@@ -401,20 +401,15 @@ def vision_rates(ws: Workspace, settings, frames_path: str) -> tuple:
             per_batch = timed(lambda: train_step(vae, optimizer, x, generator, settings.kl_tolerance, use_bf16))
             with count_saved(exclude=list(vae.parameters())) as saved:
                 vae(x, generator)
-        with threads(1):  # the encoding runs in --cores workers of one thread
-            per_frame = timed(lambda: encode_frames(vae, batch)) / len(batch)
-            mu, logvar = encode_frames(vae, batch)
-        latent_bytes = len(save_bytes({"mu": mu, "logvar": logvar})) / len(batch)
+        vae.to(memory_format=torch.contiguous_format).eval()  # as `encode_rollout` loads it
+        with threads(1):  # the encoding runs in --cores workers of one thread, a rollout a call
+            per_frame = timed(lambda: encode_frames(vae, frames)) / len(frames)
+            mu, logvar = encode_frames(vae, frames)
+            latent = ws.folder / "latent.npz"
+            per_frame += timed(lambda: save_npz(latent, {"mu": mu, "logvar": logvar}, {})) / len(frames)
+        latent_bytes = latent.stat().st_size / len(frames)
         return per_batch, per_frame, per_read, latent_bytes, saved.nbytes, vae, use_bf16, batch[0].nbytes
     return ws.once(("vision", key_of(settings)), make)
-
-
-def save_bytes(arrays: dict) -> bytes:
-    """The compressed `.npz` bytes of `arrays` (what a latent file costs on disk)."""
-    import io  # lazy: only the estimate sizes files in memory
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    return buffer.getvalue()
 
 
 # ------------------------------------------------------------------------------------- 3. the Model

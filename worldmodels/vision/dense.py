@@ -65,6 +65,8 @@ def _dense(sizes, last: nn.Module | None = None) -> list[nn.Module]:
 class DenseVision(nn.Module):
     """The dense VAE of Table 4.8, or with `variational=False` the dense AE of Table 4.9."""
 
+    encode_batch = 256  # frames per call when encoding latents (a frame is 375 numbers)
+
     def __init__(self, z_dim: int = 16, hidden_dims: tuple[int, ...] = (512,), variational: bool = True,
                  input_dim: int = FRAME_SIZE):
         super().__init__()

@@ -52,9 +52,11 @@ def load_vision(path, device: torch.device | str = "cpu") -> tuple[nn.Module, di
 
 
 @torch.no_grad()
-def encode_frames(vae: nn.Module, frames: np.ndarray, batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """uint8 frames (N, 64, 64, 3) or states (N, 375) -> `mu`, `logvar` (N, z) float32."""
+def encode_frames(vae: nn.Module, frames: np.ndarray, batch_size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 frames (N, 64, 64, 3) or states (N, 375) -> `mu`, `logvar` (N, z) float32, `batch_size`
+    frames a call (by default the Vision's `encode_batch`)."""
     device = next(vae.parameters()).device
+    batch_size = batch_size or vae.encode_batch
     mus, logvars = [], []
     for start in range(0, len(frames), batch_size):
         mu, logvar = vae.encode(vae.frames_to_tensor(frames[start:start + batch_size], device))

@@ -45,6 +45,7 @@ class ConvVAE(nn.Module):
 
     variational = True
     autocast_bf16 = True  # bf16 autocast trains it ~2.5x faster on CPUs with bf16 units (docs/stages.md)
+    encode_batch = 64  # frames per call when encoding latents: on one CPU thread 256 took 1.25x as long
     frames_to_tensor = staticmethod(frames_to_tensor)
     tensor_to_frames = staticmethod(tensor_to_frames)
     frames_to_images = staticmethod(lambda frames: frames)  # the frames are images already
